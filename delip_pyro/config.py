@@ -1,0 +1,71 @@
+"""Typed dataclass configurations on the command line: one ``--field-name`` option per field."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import typing
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+def _parse_bool(text: str) -> bool:
+    low = text.lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected a boolean (true/false), got {text!r}")
+
+
+def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, prefix: str = "", title: str | None = None) -> None:
+    """Add an option for every field of dataclass ``cls``, defaulting to the field's default.
+
+    ``prefix`` namespaces the options (``--env-motion-noise``) when several configs share a parser.
+    """
+    group = parser.add_argument_group(title or cls.__name__)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        name = "--" + (prefix + "-" if prefix else "") + f.name.replace("_", "-")
+        dest = (prefix + "_" if prefix else "") + f.name
+        hint = hints[f.name]
+        origin = typing.get_origin(hint)
+        args = typing.get_args(hint)
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = None
+        kwargs: dict[str, Any] = {"dest": dest, "default": default}
+        if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
+            non_none = [a for a in args if a is not type(None)]
+            hint = non_none[0] if len(non_none) == 1 else str
+            origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if origin in (tuple, list):
+            kwargs.update(type=args[0] if args else float, nargs="+")
+        elif hint is bool:
+            kwargs.update(type=_parse_bool, metavar="BOOL")
+        elif typing.get_origin(hint) is typing.Literal:
+            kwargs.update(choices=list(typing.get_args(hint)))
+        else:
+            kwargs.update(type=hint)
+        kwargs["help"] = f"(default: {default})"
+        group.add_argument(name, **kwargs)
+
+
+def dataclass_from_arguments(cls: type[T], args: argparse.Namespace, prefix: str = "") -> T:
+    """Build ``cls`` from the options that :func:`add_dataclass_arguments` added."""
+    values = {}
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        dest = (prefix + "_" if prefix else "") + f.name
+        value = getattr(args, dest)
+        if isinstance(value, list):
+            value = tuple(value)
+        values[f.name] = value
+    return cls(**values)
