@@ -1,0 +1,163 @@
+"""Aggregate a sweep's ``results.jsonl`` into ``summary.csv`` and the paper-style figures."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from ..io import atomic_path
+
+SUMMARY_COLUMNS = (
+    "variant",
+    "method",
+    "train_episodes",
+    "n_seeds",
+    "mean_return",
+    "stderr_return",
+    "mean_regret",
+    "stderr_regret",
+    "stderr_basis",
+    "mean_train_seconds",
+)
+REFERENCE_METHODS = ("oracle", "random")
+
+
+def read_results(path: str | os.PathLike) -> list[dict]:
+    """The records of a ``results.jsonl``; a torn last line (an interrupted write) is ignored."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    records = []
+    lines = path.read_text().splitlines()
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                break
+            raise ValueError(f"{path}: line {i + 1} is not valid JSON") from None
+    return records
+
+
+def _stderr(values: np.ndarray) -> float:
+    return float(values.std(ddof=1) / math.sqrt(values.size)) if values.size > 1 else float("nan")
+
+
+def summarise(records: list[dict]) -> list[dict]:
+    """Mean and standard error over seeds per (variant, method, train_episodes).
+
+    With a single seed the standard error falls back to the one over evaluation episodes
+    (``stderr_basis`` says which). Failed cells are left out. The latest record of a cell wins.
+    """
+    latest: dict[str, dict] = {}
+    for r in records:
+        if r.get("status", "ok") == "ok":
+            latest[r.get("cell_id", str(len(latest)))] = r
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in latest.values():
+        groups[(r["variant"], r["method"], r.get("train_episodes"))].append(r)
+    rows = []
+    for (variant, method, n_train), rs in groups.items():
+        ret = np.array([r["mean_return"] for r in rs], dtype=float)
+        reg = np.array([r["mean_regret"] for r in rs], dtype=float)
+        if len(rs) > 1:
+            se_ret, se_reg, basis = _stderr(ret), _stderr(reg), "seeds"
+        else:
+            r = rs[0]
+            se_ret = float(r.get("stderr_return", float("nan")))
+            regrets = np.asarray(r.get("regrets", []), dtype=float)
+            se_reg = _stderr(regrets) if regrets.size > 1 else float("nan")
+            basis = "episodes"
+        secs = [r.get("train_seconds") for r in rs if r.get("train_seconds") is not None]
+        rows.append(
+            {
+                "variant": variant,
+                "method": method,
+                "train_episodes": n_train,
+                "n_seeds": len(rs),
+                "mean_return": float(ret.mean()),
+                "stderr_return": se_ret,
+                "mean_regret": float(reg.mean()),
+                "stderr_regret": se_reg,
+                "stderr_basis": basis,
+                "mean_train_seconds": float(np.mean(secs)) if secs else None,
+            }
+        )
+    rows.sort(key=lambda r: (r["variant"], r["method"], -1 if r["train_episodes"] is None else r["train_episodes"]))
+    return rows
+
+
+def write_summary_csv(rows: list[dict], path: str | os.PathLike) -> Path:
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=SUMMARY_COLUMNS)
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: ("" if r[k] is None else r[k]) for k in SUMMARY_COLUMNS})
+    return path
+
+
+def plot_summary(rows: list[dict], path: str | os.PathLike, title: str | None = None) -> Path:
+    """Mean return (top) and mean regret (bottom) vs training episodes, one column per variant.
+
+    Learned methods are lines with error bars over a log axis; the reference agents (Oracle,
+    random), which need no training data, are horizontal lines with a band.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    variants = sorted({r["variant"] for r in rows})
+    if not variants:
+        raise ValueError("nothing to plot: the summary has no rows")
+    fig, axes = plt.subplots(2, len(variants), figsize=(5 * len(variants), 7), squeeze=False, sharex="col")
+    colors = {"delip": "C0", "drqn": "C1", "oracle": "C2", "random": "C7"}
+    for j, variant in enumerate(variants):
+        vrows = [r for r in rows if r["variant"] == variant]
+        sizes = sorted({r["train_episodes"] for r in vrows if r["train_episodes"] is not None})
+        for i, (key, label) in enumerate((("return", "mean return"), ("regret", "mean regret"))):
+            ax = axes[i, j]
+            for method in sorted({r["method"] for r in vrows}):
+                mrows = sorted(
+                    (r for r in vrows if r["method"] == method),
+                    key=lambda r: -1 if r["train_episodes"] is None else r["train_episodes"],
+                )
+                y = np.array([r[f"mean_{key}"] for r in mrows])
+                e = np.nan_to_num(np.array([r[f"stderr_{key}"] for r in mrows], dtype=float))
+                color = colors.get(method)
+                if mrows[0]["train_episodes"] is None:
+                    if sizes:
+                        ax.axhline(y[0], ls="--", color=color, label=method)
+                        ax.axhspan(y[0] - e[0], y[0] + e[0], color=color, alpha=0.15, lw=0)
+                    else:
+                        ax.errorbar([1], y[:1], yerr=e[:1], fmt="s", color=color, label=method, capsize=3)
+                else:
+                    x = [r["train_episodes"] for r in mrows]
+                    ax.errorbar(x, y, yerr=e, marker="o", capsize=3, color=color, label=method)
+            if sizes:
+                ax.set_xscale("log")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+            if i == 0:
+                ax.set_title(variant)
+            else:
+                ax.set_xlabel("training episodes")
+        axes[0, j].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path, suffix=path.suffix) as tmp:
+        fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".") or "png")
+    plt.close(fig)
+    return path

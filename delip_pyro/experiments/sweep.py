@@ -1,0 +1,263 @@
+"""The sweep engine: cells, their shared dependencies, parallel execution, resume, failure capture.
+
+A *cell* is one (variant, method, training episodes, seed). Methods are looked up by name in a
+registry of ``"module:function"`` strings, so that worker processes (local or Ray) can import
+them. What several cells share (a seed's reward-free pretraining) is a *dependency*: built once
+into ``<out>/shared/<key>`` and reused by every cell, and by a resumed sweep.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import importlib
+import json
+import multiprocessing as mp
+import os
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from tqdm.auto import tqdm
+
+from .. import __version__
+from ..io import atomic_write_json
+from .summary import plot_summary, read_results, summarise, write_summary_csv
+
+VARIANTS = ("full-env", "rewards-only", "changed-reward")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One point of the sweep; ``train_episodes`` is None for agents that learn nothing."""
+
+    variant: str
+    method: str
+    train_episodes: int | None
+    seed: int
+
+    @property
+    def cell_id(self) -> str:
+        n = "ref" if self.train_episodes is None else f"n{self.train_episodes}"
+        return f"{self.variant}/{self.method}/{n}/s{self.seed}"
+
+
+@dataclass(frozen=True)
+class Dependency:
+    """Something cells share, built once by ``build(config, path, **args)`` into ``path``."""
+
+    key: str
+    build: str  # "module:function"
+    args: tuple = ()  # (name, value) pairs, hashable
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """How to run a method: ``run(cell, config, deps, workdir) -> dict`` and its dependencies."""
+
+    run: str  # "module:function"
+    needs: str | None = None  # "module:function" (cell, config) -> list[Dependency]
+    learns: bool = True  # False: one reference cell per (variant, seed), no training episodes
+
+
+def resolve(qualname: str) -> Callable:
+    module, _, name = qualname.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def plan_cells(variants, methods, train_episodes, seeds, registry: dict[str, MethodSpec]) -> list[Cell]:
+    """Every cell of the grid, reference agents once per (variant, seed)."""
+    unknown = [m for m in methods if m not in registry]
+    if unknown:
+        raise ValueError(f"unknown methods {unknown}; known: {sorted(registry)}")
+    cells = []
+    for seed in seeds:
+        for variant in variants:
+            for method in methods:
+                if registry[method].learns:
+                    cells.extend(Cell(variant, method, int(n), int(seed)) for n in train_episodes)
+                else:
+                    cells.append(Cell(variant, method, None, int(seed)))
+    return cells
+
+
+def _execute_cell(cell: Cell, spec: MethodSpec, config, deps: dict[str, str], workdir: str) -> dict:
+    """Run one cell in whatever process it lands in; never raises: errors become records."""
+    t0 = time.time()
+    base = {"cell_id": cell.cell_id, **asdict(cell)}
+    try:
+        result = resolve(spec.run)(cell, config, {k: Path(v) for k, v in deps.items()}, Path(workdir))
+        record = {**result, **base, "status": "ok"}
+    except Exception as e:  # a failing cell is recorded and the sweep goes on
+        record = {**base, "status": "error", "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
+    record["wall_seconds"] = time.time() - t0
+    return record
+
+
+def _build_dependency(dep: Dependency, config, path: str) -> tuple[str, str | None]:
+    try:
+        resolve(dep.build)(config, Path(path), **dict(dep.args))
+        return dep.key, None
+    except Exception as e:
+        return dep.key, f"{type(e).__name__}: {e}\n{traceback.format_exc()}"
+
+
+def _worker_init(threads: int) -> None:
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+
+
+class _Executor:
+    """Run callables serially, on a local process pool, or on Ray, behind one small interface."""
+
+    def __init__(self, backend: str, workers: int, ray_address: str | None = None):
+        self.backend = backend
+        self.pool = None
+        if backend == "local" and workers > 1:
+            ctx = mp.get_context("spawn")
+            self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(1,))
+        elif backend == "ray":
+            try:
+                import ray
+            except ImportError:
+                raise ValueError("--backend ray needs Ray: pip install 'delip-pyro[ray]'") from None
+            if not ray.is_initialized():
+                ray.init(address=ray_address) if ray_address else ray.init()
+            self._ray = ray
+            self._remote = ray.remote(lambda fn, *args: fn(*args))
+        elif backend not in ("local", "ray"):
+            raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+
+    def map_unordered(self, fn, arg_tuples):
+        """Yield ``fn(*args)`` for each args tuple as results arrive."""
+        if self.backend == "ray":
+            pending = [self._remote.remote(fn, *args) for args in arg_tuples]
+            while pending:
+                done, pending = self._ray.wait(pending, num_returns=1)
+                yield self._ray.get(done[0])
+        elif self.pool is None:
+            for args in arg_tuples:
+                yield fn(*args)
+        else:
+            futures = [self.pool.submit(fn, *args) for args in arg_tuples]
+            try:
+                for fut in cf.as_completed(futures):
+                    yield fut.result()
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+@dataclass
+class SweepOutcome:
+    out_dir: Path
+    ran: int
+    skipped: int
+    failed: list[str] = field(default_factory=list)
+    summary_rows: list[dict] = field(default_factory=list)
+    figure: Path | None = None
+
+
+def run_sweep(
+    config,
+    cells: list[Cell],
+    registry: dict[str, MethodSpec],
+    out_dir: str | os.PathLike,
+    resume: bool = False,
+    backend: str = "local",
+    workers: int = 1,
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> SweepOutcome:
+    """Run every cell not yet finished in ``out_dir/results.jsonl``; then summarise and plot.
+
+    A new sweep refuses an ``out_dir`` that already holds results unless ``resume`` is set:
+    finished cells are never recomputed, failed ones are tried again.
+    """
+    out = Path(out_dir)
+    results_path = out / "results.jsonl"
+    if results_path.exists() and not resume:
+        raise FileExistsError(f"{results_path}: a sweep already wrote results here; pass --resume to continue it")
+    out.mkdir(parents=True, exist_ok=True)
+    config_dict = asdict(config) if hasattr(config, "__dataclass_fields__") else dict(config)
+    atomic_write_json(out / "sweep.json", {"config": config_dict, "version": __version__, "cells": len(cells)})
+
+    done = {r["cell_id"] for r in read_results(results_path) if r.get("status") == "ok"}
+    todo = [c for c in cells if c.cell_id not in done]
+    skipped = len(cells) - len(todo)
+
+    deps_of: dict[str, list[Dependency]] = {}
+    all_deps: dict[str, Dependency] = {}
+    for c in todo:
+        spec = registry[c.method]
+        deps = list(resolve(spec.needs)(c, config)) if spec.needs else []
+        deps_of[c.cell_id] = deps
+        all_deps.update({d.key: d for d in deps})
+    shared = out / "shared"
+    dep_path = {k: shared / k for k in all_deps}
+    missing = [d for k, d in all_deps.items() if not dep_path[k].exists()]
+
+    executor = _Executor(backend, workers, ray_address)
+    dep_errors: dict[str, str] = {}
+    failed: list[str] = []
+    ran = 0
+    try:
+        if missing:
+            shared.mkdir(parents=True, exist_ok=True)
+            bar = tqdm(total=len(missing), desc="shared pretraining", disable=not progress)
+            for key, err in executor.map_unordered(
+                _build_dependency, [(d, config, str(dep_path[d.key])) for d in missing]
+            ):
+                if err:
+                    dep_errors[key] = err
+                bar.update(1)
+            bar.close()
+        runnable, records_now = [], []
+        for c in todo:
+            bad = [d.key for d in deps_of[c.cell_id] if d.key in dep_errors]
+            if bad:
+                records_now.append(
+                    {"cell_id": c.cell_id, **asdict(c), "status": "error", "error": f"dependency {bad[0]} failed: {dep_errors[bad[0]].splitlines()[0]}"}
+                )
+            else:
+                runnable.append(c)
+        with open(results_path, "a") as f:
+
+            def append(record):
+                f.write(json.dumps(record, default=str) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+
+            for record in records_now:
+                append(record)
+                failed.append(record["cell_id"])
+            args = [
+                (c, registry[c.method], config, {d.key: str(dep_path[d.key]) for d in deps_of[c.cell_id]}, str(out / "cells" / c.cell_id.replace("/", "_")))
+                for c in runnable
+            ]
+            bar = tqdm(total=len(args), desc="cells", disable=not progress)
+            for record in executor.map_unordered(_execute_cell, args):
+                append(record)
+                ran += 1
+                if record["status"] != "ok":
+                    failed.append(record["cell_id"])
+                bar.set_postfix_str(record["cell_id"])
+                bar.update(1)
+            bar.close()
+    finally:
+        executor.close()
+
+    rows = summarise(read_results(results_path))
+    write_summary_csv(rows, out / "summary.csv")
+    figure = plot_summary(rows, out / "return_regret.png") if rows else None
+    return SweepOutcome(out, ran, skipped, failed, rows, figure)

@@ -1,0 +1,31 @@
+"""Cheap stand-in methods for testing the sweep engine (importable by spawned workers)."""
+
+from pathlib import Path
+
+from delip_pyro.experiments.sweep import Dependency
+
+
+def needs(cell, config):
+    return [Dependency(f"pre-s{cell.seed}", "sweep_fakes:build")]
+
+
+def build(config, path: Path):
+    path.mkdir(parents=True)
+    (path / "built").write_text("1")
+    log = Path(config["log"])
+    with open(log / "builds.txt", "a") as f:
+        f.write(path.name + "\n")
+
+
+def run(cell, config, deps, workdir):
+    log = Path(config["log"])
+    with open(log / "runs.txt", "a") as f:
+        f.write(cell.cell_id + "\n")
+    if config.get("fail_at") is not None and cell.train_episodes == config["fail_at"]:
+        raise RuntimeError("boom at %d" % cell.train_episodes)
+    for p in deps.values():
+        assert (p / "built").exists()
+    n = cell.train_episodes or 1000
+    ret = 10.0 + cell.seed + (n / 100.0 if cell.method == "learner" else 50.0)
+    return {"method": cell.method, "episodes": 4, "mean_return": ret, "stderr_return": 1.0,
+            "mean_regret": 100.0 - ret, "regrets": [100.0 - ret - 1, 100.0 - ret + 1], "train_seconds": 0.1}

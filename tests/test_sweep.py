@@ -1,0 +1,89 @@
+"""The sweep engine and its summary, on stand-in methods and a hand-made results file."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from delip_pyro.experiments.summary import read_results, summarise, write_summary_csv
+from delip_pyro.experiments.sweep import MethodSpec, plan_cells, run_sweep
+
+REG = {
+    "learner": MethodSpec(run="sweep_fakes:run", needs="sweep_fakes:needs"),
+    "oracle": MethodSpec(run="sweep_fakes:run", learns=False),
+}
+
+
+def _cfg(tmp_path, **kw):
+    (tmp_path / "log").mkdir(exist_ok=True)
+    return {"log": str(tmp_path / "log"), **kw}
+
+
+def _lines(path):
+    return path.read_text().split() if path.exists() else []
+
+
+def test_plan_cells_grid():
+    cells = plan_cells(["full-env", "rewards-only"], ["learner", "oracle"], [10, 100], [0, 1], REG)
+    assert len(cells) == 2 * 2 * (2 + 1)
+    assert len({c.cell_id for c in cells}) == len(cells)
+    with pytest.raises(ValueError, match="unknown methods"):
+        plan_cells(["full-env"], ["nope"], [10], [0], REG)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_sweep_runs_records_failures_and_resumes(tmp_path, workers):
+    cfg = _cfg(tmp_path, fail_at=100)
+    cells = plan_cells(["full-env"], ["learner", "oracle"], [10, 100, 1000], [0, 1], REG)
+    out = tmp_path / "sweep"
+    res = run_sweep(cfg, cells, REG, out, workers=workers, progress=False)
+    assert res.ran == 8 and sorted(res.failed) == ["full-env/learner/n100/s0", "full-env/learner/n100/s1"]
+    records = read_results(out / "results.jsonl")
+    errors = [r for r in records if r["status"] == "error"]
+    assert len(errors) == 2 and "boom at 100" in errors[0]["error"]
+    assert (out / "summary.csv").exists() and (out / "return_regret.png").stat().st_size > 10_000
+    # the shared dependency was built once per seed, not once per cell
+    assert sorted(_lines(tmp_path / "log" / "builds.txt")) == ["pre-s0", "pre-s1"]
+    # a second run without --resume refuses to touch the results
+    before = (out / "results.jsonl").read_bytes()
+    with pytest.raises(FileExistsError, match="--resume"):
+        run_sweep(cfg, cells, REG, out, progress=False)
+    assert (out / "results.jsonl").read_bytes() == before
+    # resume: only the failed cells run again (now they succeed), nothing finished is recomputed
+    (tmp_path / "log" / "runs.txt").unlink()
+    cfg["fail_at"] = None
+    res = run_sweep(cfg, cells, REG, out, resume=True, workers=workers, progress=False)
+    assert res.skipped == 6 and res.ran == 2 and not res.failed
+    assert sorted(_lines(tmp_path / "log" / "runs.txt")) == ["full-env/learner/n100/s0", "full-env/learner/n100/s1"]
+    assert sorted(_lines(tmp_path / "log" / "builds.txt")) == ["pre-s0", "pre-s1"]
+    rows = {(r["method"], r["train_episodes"]): r for r in res.summary_rows}
+    assert rows[("learner", 100)]["n_seeds"] == 2
+
+
+def test_summary_means_and_standard_errors_on_hand_made_results(tmp_path):
+    recs = [
+        {"cell_id": "a0", "variant": "full-env", "method": "delip", "train_episodes": 25, "seed": 0, "mean_return": 10.0, "mean_regret": 80.0, "stderr_return": 2.0, "status": "ok"},
+        {"cell_id": "a1", "variant": "full-env", "method": "delip", "train_episodes": 25, "seed": 1, "mean_return": 20.0, "mean_regret": 70.0, "stderr_return": 2.0, "status": "ok"},
+        {"cell_id": "a2", "variant": "full-env", "method": "delip", "train_episodes": 25, "seed": 2, "mean_return": 36.0, "mean_regret": 54.0, "stderr_return": 2.0, "status": "ok"},
+        {"cell_id": "a3", "variant": "full-env", "method": "delip", "train_episodes": 25, "seed": 3, "status": "error", "error": "x"},
+        {"cell_id": "b0", "variant": "full-env", "method": "oracle", "train_episodes": None, "seed": 0, "mean_return": 88.0, "mean_regret": 2.0, "stderr_return": 0.5, "regrets": [1.0, 2.0, 3.0], "status": "ok"},
+        # a cell recorded twice (failed, then resumed): the latest ok record counts once
+        {"cell_id": "a0", "variant": "full-env", "method": "delip", "train_episodes": 25, "seed": 0, "mean_return": 10.0, "mean_regret": 80.0, "stderr_return": 2.0, "status": "ok"},
+    ]
+    path = tmp_path / "results.jsonl"
+    path.write_text("\n".join(json.dumps(r) for r in recs) + "\n{\"torn")
+    rows = summarise(read_results(path))
+    delip = next(r for r in rows if r["method"] == "delip")
+    assert delip["n_seeds"] == 3 and delip["mean_return"] == pytest.approx(22.0)
+    expected_se = np.std([10, 20, 36], ddof=1) / math.sqrt(3)
+    assert delip["stderr_return"] == pytest.approx(expected_se)
+    assert delip["mean_regret"] == pytest.approx(68.0) and delip["stderr_basis"] == "seeds"
+    oracle = next(r for r in rows if r["method"] == "oracle")
+    assert oracle["stderr_return"] == 0.5 and oracle["stderr_regret"] == pytest.approx(1 / math.sqrt(3))
+    assert oracle["stderr_basis"] == "episodes"
+    write_summary_csv(rows, tmp_path / "summary.csv")
+    with open(tmp_path / "summary.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [t["method"] for t in table] == ["delip", "oracle"] and table[1]["train_episodes"] == ""
