@@ -22,7 +22,9 @@ $(STAMP): pyproject.toml Makefile
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
 
+# the slow checks also exercise the optional extras (pomdp-py for the planner benchmark, Ray)
 test-slow: $(STAMP)
+	$(PY) -m pip install --quiet -e ".[test,bench,ray]"
 	$(PY) -m pytest -q -m slow
 
 demo: $(STAMP)

@@ -87,3 +87,20 @@ def test_summary_means_and_standard_errors_on_hand_made_results(tmp_path):
     with open(tmp_path / "summary.csv") as f:
         table = list(csv.DictReader(f))
     assert [t["method"] for t in table] == ["delip", "oracle"] and table[1]["train_episodes"] == ""
+
+
+@pytest.mark.slow
+def test_sweep_on_a_local_ray_cluster(tmp_path):
+    ray = pytest.importorskip("ray", reason="the Ray backend is an optional extra: make test-slow installs it")
+    import os
+
+    here = os.path.dirname(__file__)
+    ray.init(num_cpus=2, include_dashboard=False, runtime_env={"env_vars": {"PYTHONPATH": here}})
+    try:
+        cfg = _cfg(tmp_path, fail_at=100)
+        cells = plan_cells(["full-env"], ["learner", "oracle"], [10, 100], [0], REG)
+        res = run_sweep(cfg, cells, REG, tmp_path / "sweep", backend="ray", progress=False)
+        assert res.ran == 3 and res.failed == ["full-env/learner/n100/s0"]
+        assert (tmp_path / "sweep" / "summary.csv").exists()
+    finally:
+        ray.shutdown()
