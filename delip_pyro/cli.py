@@ -19,7 +19,7 @@ from .data import DatasetError, TrajectoryDataset, collect_random
 from .envs import DoorsConfig
 
 # Modules that add sub-commands of their own (imported when the parser is built).
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("delip_pyro.evaluation",)
 
 
 class CommandError(Exception):
