@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -19,7 +20,7 @@ from .data import DatasetError, TrajectoryDataset, collect_random
 from .envs import DoorsConfig
 
 # Modules that add sub-commands of their own (imported when the parser is built).
-COMMAND_MODULES: tuple[str, ...] = ("delip_pyro.evaluation", "delip_pyro.baselines.drqn_cli")
+COMMAND_MODULES: tuple[str, ...] = ("delip_pyro.evaluation", "delip_pyro.baselines.drqn_cli", "delip_pyro.training", "delip_pyro.diagnostics")
 
 
 class CommandError(Exception):
@@ -103,6 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"delip {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into a reader that stopped early (`delip info F | head`)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,299 @@
+"""Is a fitted DELIP model any good? Doors found, goal reward found, held-out ELBO, k-step accuracy.
+
+The latent is identified only up to a transformation, so it is aligned with the true position of
+held-out trajectories (used for this diagnostic only) by a *monotone* map, affine by default or
+isotonic (1-D latent), never by free binning (which can "find" doors in a latent that ignores
+position). The model's predictions are then read along the true position grid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from .data import TrajectoryDataset, collect_random
+from .envs import DoorsConfig, DoorsPOMDP
+from .io import atomic_path, atomic_write_json, run_metadata
+
+HELDOUT_SEED_OFFSET = 1_000_003
+
+
+@dataclass(frozen=True)
+class DiagnosticConfig:
+    """How the model-quality diagnostic reads a model."""
+
+    episodes: int = 500  # fresh held-out random-policy episodes when no --data is given
+    grid_step: float = 0.1
+    alignment: Literal["affine", "isotonic"] = "affine"
+    threshold: float = 0.5  # a predicted signal above this is "on"
+    door_tolerance: float = 1.0  # a predicted door's centre must lie this close to a true door
+    max_door_width: float = 3.0  # wider "on" regions are blurs, not doors (true width: 2)
+    k_steps: tuple[int, ...] = (1, 5, 10)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["k_steps"] = list(self.k_steps)
+        return d
+
+
+@dataclass
+class Alignment:
+    """A monotone map between true position and latent: ``to_latent(x [G]) -> [G, D]``."""
+
+    method: str
+    r2: float  # R^2 of the affine fit of position on the latent (how much of position it holds)
+    slope: list
+    intercept: list
+    knots_x: np.ndarray | None = None
+    knots_s: np.ndarray | None = None
+
+    def to_latent(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        if self.method == "isotonic":
+            return np.interp(x, self.knots_x, self.knots_s)[:, None]
+        return x[:, None] * np.asarray(self.slope)[None, :] + np.asarray(self.intercept)[None, :]
+
+
+def _pav(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pool-adjacent-violators: increasing block means of ``y`` and their sizes."""
+    means, sizes = [], []
+    for v in y:
+        means.append(float(v))
+        sizes.append(1)
+        while len(means) > 1 and means[-2] > means[-1]:
+            m2, s2 = means.pop(), sizes.pop()
+            m1, s1 = means.pop(), sizes.pop()
+            means.append((m1 * s1 + m2 * s2) / (s1 + s2))
+            sizes.append(s1 + s2)
+    return np.array(means), np.array(sizes)
+
+
+def align(states: np.ndarray, positions: np.ndarray, method: str = "affine") -> Alignment:
+    """Fit the monotone latent-position map from ``states [N, T, D]`` and ``positions [N, T]``."""
+    s = states.reshape(-1, states.shape[-1]).astype(np.float64)
+    x = positions.reshape(-1).astype(np.float64)
+    X = np.concatenate([s, np.ones((len(s), 1))], axis=1)
+    coef, *_ = np.linalg.lstsq(X, x, rcond=None)
+    resid = x - X @ coef
+    r2 = float(1 - resid.var() / x.var()) if x.var() > 0 else 0.0
+    # typical latent at each position: affine regression of the latent on position
+    A = np.stack([x, np.ones_like(x)], axis=1)
+    sc, *_ = np.linalg.lstsq(A, s, rcond=None)  # [2, D]
+    if method == "affine":
+        return Alignment("affine", r2, sc[0].tolist(), sc[1].tolist())
+    if method != "isotonic":
+        raise ValueError(f"alignment must be 'affine' or 'isotonic', got {method!r}")
+    if s.shape[1] != 1:
+        raise ValueError("isotonic alignment needs a 1-D latent; use 'affine'")
+    order = np.argsort(s[:, 0])
+    s_sorted, x_sorted = s[order, 0], x[order]
+    best = None
+    for sign in (1.0, -1.0):  # position increasing or decreasing in the latent
+        means, sizes = _pav(sign * x_sorted)
+        fitted = np.repeat(means, sizes)
+        sse = float(((sign * x_sorted - fitted) ** 2).sum())
+        if best is None or sse < best[0]:
+            ends = np.cumsum(sizes)
+            starts = ends - sizes
+            block_s = np.array([s_sorted[a:b].mean() for a, b in zip(starts, ends)])
+            best = (sse, sign * means, block_s)
+    _, kx, ks = best
+    order = np.argsort(kx)
+    return Alignment("isotonic", r2, sc[0].tolist(), sc[1].tolist(), knots_x=kx[order], knots_s=ks[order])
+
+
+def count_doors(x: np.ndarray, door_signal: np.ndarray, doors, threshold=0.5, tolerance=1.0, max_width=3.0) -> dict:
+    """Doors predicted at the right place: each "on" region (signal > threshold) narrower than
+    ``max_width`` whose centre lies within ``tolerance`` of a true door matches that door; each region
+    matches at most one door."""
+    on = door_signal > threshold
+    regions = []
+    i = 0
+    while i < len(x):
+        if on[i]:
+            j = i
+            while j + 1 < len(x) and on[j + 1]:
+                j += 1
+            regions.append((float(x[i]), float(x[j])))
+            i = j + 1
+        else:
+            i += 1
+    found, used = [], set()
+    for d in doors:
+        for k, (a, b) in enumerate(regions):
+            centre, width = 0.5 * (a + b), b - a
+            if k not in used and width <= max_width and abs(centre - d) <= tolerance:
+                found.append(float(d))
+                used.add(k)
+                break
+    return {
+        "doors_found": len(found),
+        "found_doors": found,
+        "predicted_door_regions": [[round(a, 2), round(b, 2)] for a, b in regions],
+        "spurious_door_regions": len(regions) - len(used),
+    }
+
+
+@torch.no_grad()
+def k_step_accuracy(model, states: torch.Tensor, observations: torch.Tensor, actions: torch.Tensor, k: int, threshold=0.5) -> float:
+    """Open-loop accuracy of the discretised observation ``k`` steps ahead: from the guide's state at
+    ``t``, roll the transition mean forward with the true actions, threshold ``mu^o`` and compare."""
+    N, T, D = states.shape
+    if k >= T:
+        return float("nan")
+    s = states[:, : T - k].reshape(-1, D)
+    for j in range(k):
+        s, _ = model.transition_params(s, actions[:, j : T - k + j].reshape(-1))
+    pred = model.observation_params(s)[0] > threshold
+    true = observations[:, k:].reshape(-1, 3) > threshold
+    return float((pred == true).all(-1).float().mean())
+
+
+@torch.no_grad()
+def evaluate_model(
+    model, guide, data: TrajectoryDataset, config: DiagnosticConfig | None = None, env: DoorsConfig | None = None, seed: int = 0, use_rewards: bool | None = None
+) -> dict:
+    """All of the diagnostic's figures for ``model`` and ``guide`` on held-out ``data`` (a dict).
+    ``use_rewards=False`` leaves the reward term out of the ELBO (a reward-free, pretrain model)."""
+    from .training import data_tensors, evaluate_elbo
+
+    config = config or DiagnosticConfig()
+    env = env or data.env_config
+    pomdp = DoorsPOMDP(env)
+    obs, act, rew = data_tensors(data, next(model.parameters()).device)
+    states = guide.sample_states(obs, act, rew if guide.config.reward_input else None, mean=True)
+    al = align(states.cpu().numpy(), data.positions, config.alignment)
+
+    x = np.round(np.arange(env.x_min, env.x_max + 1e-9, config.grid_step), 6)
+    s_grid = torch.as_tensor(al.to_latent(x), dtype=torch.float32, device=states.device)
+    o_pred = model.observation_params(s_grid)[0].cpu().numpy()
+    o_true = pomdp.signal_means(x)
+    r_pred = np.stack(
+        [model.reward_params(s_grid, torch.full((len(x),), a, dtype=torch.long, device=states.device))[0].cpu().numpy() for a in range(3)],
+        axis=1,
+    )
+    r_true = np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(3)], axis=1)
+    doors = count_doors(x, o_pred[:, 2], env.doors, config.threshold, config.door_tolerance, config.max_door_width)
+
+    g = env.goal_position
+    near = np.abs(x - g) < env.door_halfwidth
+    far = np.abs(x - g) >= env.door_halfwidth + 1.0
+    goal_peak = float(r_pred[near, 2].max())
+    goal_elsewhere = float(r_pred[far, 2].max())
+    wall_left = x - env.step_size < env.x_min
+    wall_right = x + env.step_size > env.x_max
+    has_r = data.has_rewards if use_rewards is None else (use_rewards and data.has_rewards)
+    out = {
+        **doors,
+        "goal_reward_found": bool(goal_peak > config.threshold and goal_elsewhere < config.threshold),
+        "goal_reward_peak": goal_peak,
+        "open_reward_max_elsewhere": goal_elsewhere,
+        "wall_penalties_found": bool(r_pred[wall_left, 0].min() < -config.threshold and r_pred[wall_right, 1].min() < -config.threshold),
+        "alignment": {"method": al.method, "r2_position_on_latent": al.r2, "slope": al.slope, "intercept": al.intercept},
+        "observation_mae": float(np.abs(o_pred - o_true).mean()),
+        "reward_mae": float(np.abs(r_pred - r_true).mean()),
+        "heldout_elbo_per_step": evaluate_elbo(model, guide, data, seed=seed, use_rewards=has_r),
+        "k_step_accuracy": {str(k): k_step_accuracy(model, states, obs, act, k, config.threshold) for k in (0,) + tuple(config.k_steps)},
+        "no_door_baseline_accuracy": float(((obs > config.threshold).sum(-1) == 0).float().mean()),
+        "episodes": data.n_episodes,
+        "grid": {
+            "x": x.tolist(),
+            "observation_predicted": o_pred.round(4).tolist(),
+            "observation_true": o_true.tolist(),
+            "reward_predicted": r_pred.round(4).tolist(),
+            "reward_true": r_true.tolist(),
+        },
+    }
+    return out
+
+
+def plot_diagnostic(result: dict, path: str | Path, title: str = "") -> Path:
+    """The paper's figure: predicted vs true signals (left, right, door) and rewards per action."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = result["grid"]
+    x = np.array(g["x"])
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    op, ot = np.array(g["observation_predicted"]), np.array(g["observation_true"])
+    for i, (name, c) in enumerate(zip(("left", "right", "door"), ("C0", "C1", "C2"))):
+        axes[0].plot(x, ot[:, i], color=c, ls="--", lw=1)
+        axes[0].plot(x, op[:, i], color=c, label=f"{name} (predicted)")
+    axes[0].set_ylabel("signal")
+    axes[0].set_title(title or f"doors found {result['doors_found']}/4, goal reward found {result['goal_reward_found']}")
+    axes[0].legend(fontsize=8)
+    rp, rt = np.array(g["reward_predicted"]), np.array(g["reward_true"])
+    for i, (name, c) in enumerate(zip(("left", "right", "open"), ("C0", "C1", "C3"))):
+        axes[1].plot(x, rt[:, i], color=c, ls="--", lw=1)
+        axes[1].plot(x, rp[:, i], color=c, label=f"E[r | {name}] (predicted)")
+    axes[1].set_xlabel("true position (latent aligned by a monotone map); dashed: ground truth")
+    axes[1].set_ylabel("expected reward")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .checkpoint import CheckpointError
+    from .cli import CommandError
+    from .config import dataclass_from_arguments
+    from .training import load_model_and_guide
+
+    out = Path(args.out)
+    fig = Path(args.figure) if args.figure else out.with_suffix(".png")
+    for p in (out, fig):
+        if p.exists() and not args.force:
+            raise CommandError(f"{p}: already exists; pass --force to replace it")
+    config = dataclass_from_arguments(DiagnosticConfig, args)
+    torch.set_num_threads(args.num_threads)
+    try:
+        model, guide, ck = load_model_and_guide(args.model)
+    except CheckpointError as e:
+        raise CommandError(str(e)) from None
+    if args.data:
+        data = TrajectoryDataset.load(args.data)
+    else:
+        env = DoorsConfig.from_dict(ck.get("data", {}).get("env") or {})
+        # far from the small seeds datasets are usually collected with, so never the training data
+        data = collect_random(config.episodes, HELDOUT_SEED_OFFSET + args.seed, env)
+    result = evaluate_model(model, guide, data, config, seed=args.seed, use_rewards=ck.get("mode") != "pretrain")
+    result["mode"] = ck.get("mode")
+    result["metadata"] = run_metadata(args.seed, config.to_dict(), model_checkpoint=str(args.model), data=str(args.data or "fresh random-policy episodes"))
+    plot_diagnostic(result, fig)
+    result["figure"] = str(fig)
+    atomic_write_json(out, result)
+    k = result["k_step_accuracy"]
+    print(
+        f"doors_found {result['doors_found']}/4, goal_reward_found {result['goal_reward_found']}, "
+        f"R2 {result['alignment']['r2_position_on_latent']:.3f}, held-out ELBO/step {result['heldout_elbo_per_step']:.3f}, "
+        f"k-step accuracy {', '.join(f'{a}: {b:.3f}' for a, b in k.items())} (no-door {result['no_door_baseline_accuracy']:.3f}); "
+        f"wrote {out} and {fig}"
+    )
+    return 0
+
+
+def register(subparsers) -> None:
+    from .config import add_dataclass_arguments
+
+    p = subparsers.add_parser("evaluate-model", help="model-quality diagnostic of a trained DELIP checkpoint (doors found, ...)")
+    p.add_argument("--model", required=True, help="checkpoint written by `delip train`")
+    p.add_argument("--out", required=True, help="result JSON file")
+    p.add_argument("--data", default=None, help="held-out dataset (.npz); default: fresh random-policy episodes")
+    p.add_argument("--seed", type=int, default=0, help="seed of the ELBO estimate and of the fresh episodes (collected with seed 1000003 + SEED)")
+    p.add_argument("--figure", default=None, help="PNG of predicted vs true signals and rewards (default: OUT with .png)")
+    p.add_argument("--num-threads", type=int, default=1)
+    p.add_argument("--force", action="store_true", help="replace existing outputs")
+    add_dataclass_arguments(p, DiagnosticConfig, title="diagnostic")
+    p.set_defaults(func=_cmd_evaluate)

@@ -1,0 +1,204 @@
+"""DELIP's structured amortised guide ``q(s_t | s_{t-1}, a_{t-1}, o, r, a)``: a BiLSTM and a combiner.
+
+A bidirectional LSTM (10 hidden units) reads ``(o_t, r_t, onehot(a_t))`` over the whole episode (its
+backward half summarises ``t..T`` as in the paper, its forward half ``1..t``);
+at each ``t`` a combiner maps its summary together with ``s_{t-1}`` (a learned ``s_0`` at ``t = 1``)
+and the action ``a_{t-1}`` that led to ``s_t`` to a K-component (4) Gaussian mixture over ``s_t``.
+
+Two combiners:
+- ``"residual"`` (default): ``q(s_t | s_{t-1}, ...) = sum_k w_k N(s_{t-1} + delta_k, sigma_k)`` with
+  ``w, delta, sigma`` read from the summary alone. The increments are then independent given the
+  data, so a whole trajectory is one vectorised mixture draw and a cumulative sum: no Python loop
+  over time (fast), and a latent that integrates the actions' moves (it helps it follow position).
+- ``"full"``: the paper's literal combiner; ``s_{t-1}`` also enters the network (one step at a time).
+Both emit one Pyro site per step (``s_1 .. s_T``, each ``[B, D]``), matching the model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import pyro
+import torch
+from pyro import poutine
+from pyro.distributions import TorchDistribution, constraints
+from torch import nn
+from torch.nn import functional as F
+
+from .mixture import MixtureOfDiagNormals
+from .model import N_ACTIONS, OBS_DIM, ModelConfig, clamped_scale
+
+
+@dataclass(frozen=True)
+class GuideConfig:
+    """Architecture of the guide (paper: BiLSTM of 10 units, 4-component mixture)."""
+
+    rnn_hidden: int = 10
+    combiner_hidden: int = 50
+    n_components: int = 4
+    reward_input: bool = True  # False for reward-free pretraining (the guide never sees rewards)
+    clamp_guide: bool = True  # the early variance clamp applies to the guide's components too
+    init_log_var: float = -3.0
+    combiner: Literal["residual", "full"] = "residual"
+
+    def __post_init__(self) -> None:
+        if self.combiner not in ("residual", "full"):
+            raise ValueError(f"combiner must be 'residual' or 'full', got {self.combiner!r}")
+        for name in ("rnn_hidden", "combiner_hidden", "n_components"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class DelipGuide(nn.Module):
+    """The amortised guide over ``s_1..s_T`` (Pyro sites ``s_1``..``s_T``, each ``[B, D]``)."""
+
+    def __init__(self, latent_dim: int, config: GuideConfig | None = None, model_config: ModelConfig | None = None):
+        super().__init__()
+        self.config = config = config or GuideConfig()
+        self.latent_dim = D = latent_dim
+        K, H = config.n_components, config.combiner_hidden
+        n_in = OBS_DIM + N_ACTIONS + (1 if config.reward_input else 0)
+        self.rnn = nn.LSTM(n_in, config.rnn_hidden, batch_first=True, bidirectional=True)
+        self.s0 = nn.Parameter(torch.zeros(D))
+        self.in_summary = nn.Linear(2 * config.rnn_hidden, H)
+        self.in_action = nn.Linear(N_ACTIONS + 1, H, bias=False)  # a_{t-1} one-hot, or "none" at t=1
+        self.in_state = nn.Linear(D, H, bias=False)  # used by the "full" combiner only
+        self.out = nn.Linear(H, K + 2 * K * D)
+        with torch.no_grad():
+            self.out.bias[K + K * D :] = config.init_log_var
+        self.model_config = model_config or ModelConfig(latent_dim=latent_dim)  # clamp value, mode, bounds
+        self.register_buffer("clamp_on", torch.tensor(0.0))
+
+    def set_variance_clamp(self, on: bool) -> None:
+        self.clamp_on.fill_(1.0 if on and self.config.clamp_guide else 0.0)
+
+    def features(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-step pre-activations that do not depend on ``s_{t-1}``: ``[B, T, H]`` and ``[B, T, H]``."""
+        B, T = actions.shape
+        a1 = F.one_hot(actions, N_ACTIONS).to(observations.dtype)
+        parts = [observations, a1]
+        if self.config.reward_input:
+            if rewards is None:
+                raise ValueError("this guide reads rewards (reward_input=True) but none were given")
+            parts.insert(1, rewards.unsqueeze(-1))
+        summary, _ = self.rnn(torch.cat(parts, dim=-1))  # [B, T, 2 * rnn_hidden]
+        # a_{t-1} one-hot with an extra "no previous action" slot at t = 1
+        prev = torch.zeros(B, T, N_ACTIONS + 1, dtype=observations.dtype, device=observations.device)
+        prev[:, 0, N_ACTIONS] = 1.0
+        prev[:, 1:, :N_ACTIONS] = a1[:, :-1]
+        return self.in_summary(summary), self.in_action(prev)
+
+    def _mixture_params(self, hid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``hid [..., H]`` -> ``(delta [..., K, D], scales [..., K, D], logits [..., K])``."""
+        K, D = self.config.n_components, self.latent_dim
+        out = self.out(hid)
+        lead = out.shape[:-1]
+        delta = out[..., K : K + K * D].reshape(lead + (K, D))
+        scales = clamped_scale(out[..., K + K * D :].reshape(lead + (K, D)), self.clamp_on, self.model_config)
+        return delta, scales, out[..., :K]
+
+    def step_distribution(self, pre_t: torch.Tensor, s_prev: torch.Tensor) -> MixtureOfDiagNormals:
+        """``q(s_t | ...)`` from the step's pre-activation ``[B, H]`` and ``s_{t-1} [B, D]``."""
+        if self.config.combiner == "full":
+            pre_t = pre_t + self.in_state(s_prev)
+        delta, scales, logits = self._mixture_params(torch.tanh(pre_t))
+        return MixtureOfDiagNormals(s_prev.unsqueeze(-2) + delta, scales, logits)
+
+    def _residual_trajectory(self, pre: torch.Tensor, sample: bool = True):
+        """Residual combiner, all steps at once: states ``[B, T, D]``, ``log q`` per step ``[B, T]``
+        and the increment mixtures (``batch [B, T]``)."""
+        delta, scales, logits = self._mixture_params(torch.tanh(pre))
+        inc = MixtureOfDiagNormals(delta, scales, logits)
+        eps = inc.rsample() if sample else inc.mean
+        states = self.s0 + torch.cumsum(eps, dim=1)
+        return states, inc.log_prob(eps), inc
+
+    def guide(
+        self,
+        observations: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor | None = None,
+        index: torch.Tensor | None = None,
+        n_total: int | None = None,
+        annealing: torch.Tensor | float = 1.0,
+        register: bool = True,
+    ) -> torch.Tensor:
+        """Pyro guide matching :meth:`DelipModel.model`'s signature; returns states ``[B, T, D]``."""
+        if register:
+            pyro.module("delip_guide", self)
+        B, T = actions.shape
+        summary, act = self.features(observations, actions, rewards if self.config.reward_input else None)
+        pre = summary + act
+        s = self.s0.expand(B, -1)
+        states = []
+        with pyro.plate("trajectories", n_total or B, subsample=index if index is not None else torch.arange(B)):
+            if self.config.combiner == "residual":
+                traj, log_q, inc = self._residual_trajectory(pre)
+                for t in pyro.markov(range(T)):
+                    step = _Drawn(inc.locs[:, t], inc.scales[:, t], inc.logits[:, t], s, traj[:, t], log_q[:, t])
+                    with poutine.scale(scale=annealing):
+                        s = pyro.sample(f"s_{t + 1}", step)
+                    states.append(s)
+            else:
+                for t in pyro.markov(range(T)):
+                    with poutine.scale(scale=annealing):
+                        s = pyro.sample(f"s_{t + 1}", self.step_distribution(pre[:, t], s))
+                    states.append(s)
+        return torch.stack(states, dim=1)
+
+    @torch.no_grad()
+    def sample_states(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None = None, mean: bool = False) -> torch.Tensor:
+        """States ``[B, T, D]`` drawn from the guide (or, with ``mean``, each step's mixture mean
+        given the previous mean), in plain torch."""
+        B, T = actions.shape
+        summary, act = self.features(observations, actions, rewards if self.config.reward_input else None)
+        pre = summary + act
+        if self.config.combiner == "residual":
+            return self._residual_trajectory(pre, sample=not mean)[0]
+        s = self.s0.expand(B, -1)
+        states = []
+        for t in range(T):
+            d = self.step_distribution(pre[:, t], s)
+            s = d.mean if mean else d.sample()
+            states.append(s)
+        return torch.stack(states, dim=1)
+
+
+class _Drawn(TorchDistribution):
+    """One step of the residual guide, ``q(s_t | s_{t-1}) = mixture(s_{t-1} + delta, ...)``, whose
+    reparameterised draw and log-density were computed for all steps at once.
+
+    ``rsample`` returns that draw; ``log_prob`` of that very tensor returns the cached value (same
+    graph, same gradients); any other value is scored exactly, so replaying it stays correct.
+    """
+
+    arg_constraints = {}
+    support = constraints.real_vector
+    has_rsample = True
+
+    def __init__(self, delta, scales, logits, s_prev, value, log_q):
+        self._inc = MixtureOfDiagNormals(delta, scales, logits)
+        self._s_prev, self._value, self._log_q = s_prev, value, log_q
+        super().__init__(logits.shape[:-1], delta.shape[-1:], validate_args=False)
+
+    def rsample(self, sample_shape=torch.Size()):
+        if sample_shape:
+            return self._s_prev + self._inc.rsample(sample_shape)
+        return self._value
+
+    def sample(self, sample_shape=torch.Size()):
+        return self.rsample(sample_shape).detach()
+
+    def log_prob(self, value):
+        if value is self._value:
+            return self._log_q
+        return self._inc.log_prob(value - self._s_prev)
+
+    def expand(self, batch_shape, _instance=None):
+        if torch.Size(batch_shape) == self.batch_shape:
+            return self
+        raise NotImplementedError("the residual guide's steps are not meant to be expanded")

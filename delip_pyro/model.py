@@ -1,0 +1,238 @@
+"""The DELIP generative model of a POMDP: prior, transition, observation and reward networks.
+
+One ``nn.Module`` holds the networks (registered with ``pyro.module``). Its plain-torch methods (``prior_params``,
+``transition_params``, ``observation_params``, ``reward_params``) are what a planner-side simulator
+calls, without Pyro; its Pyro ``model(...)`` uses the very same methods, so the two views agree,
+including the variance clamp (see :meth:`DelipModel.scale_from_log_var`). Pyro is imported only
+by ``model(...)``, so a planner can load and query a fitted model (:func:`load_model`) without it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+OBS_DIM = 3
+N_ACTIONS = 3
+CLAMP_PARTS = ("prior", "transition", "observation", "reward")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of the generative model (paper, "Learning Environment Models")."""
+
+    # measured (README): on seed 4, 14 min each, D = 2 beat D = 1 on R^2 of position (0.57 vs 0.30) and
+    # held-out ELBO (-0.30 vs -0.64); neither found doors. One seed pair only.
+    latent_dim: int = 2
+    transition: Literal["linear", "gated"] = "linear"  # the paper's is linear; gated = DMM's
+    transition_hidden: int = 100  # gated transition only
+    hidden_dim: int = 100  # observation and reward MLPs: 3 linear layers, ReLU
+    clamp_log_var: float = -3.0  # the paper's clamp value
+    clamp_mode: Literal["fix", "floor"] = "fix"  # fix: log-var := clamp; floor: max(log-var, clamp)
+    clamp_prior: bool = False  # clamp the prior's variance too (its spread encodes where robots start)
+    clamp_transition: bool = True  # clamp the transition's variance (False: only observation, reward)
+    min_log_var: float = -9.0  # always-on numerical bounds, identical in both views
+    max_log_var: float = 6.0
+    init_prior_std: float = 5.0
+    # std of the initial per-action transition offsets: random ones (std 1) stuck the transition in
+    # a wrong action structure ("open" moving, "right" static); from zero it found left/right/open
+    init_action_offset: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.latent_dim, int) and self.latent_dim >= 1):
+            raise ValueError(f"latent_dim must be a positive integer, got {self.latent_dim!r}")
+        if self.transition not in ("linear", "gated"):
+            raise ValueError(f"transition must be 'linear' or 'gated', got {self.transition!r}")
+        if self.clamp_mode not in ("fix", "floor"):
+            raise ValueError(f"clamp_mode must be 'fix' or 'floor', got {self.clamp_mode!r}")
+        if not self.min_log_var < self.max_log_var:
+            raise ValueError("min_log_var must be below max_log_var")
+        if self.hidden_dim < 1 or self.transition_hidden < 1:
+            raise ValueError("hidden sizes must be >= 1")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def clamped_scale(log_var: torch.Tensor, clamp_on: torch.Tensor | None, config: ModelConfig) -> torch.Tensor:
+    """``exp(log_var / 2)`` with the paper's early clamp mixed in by ``clamp_on`` (0. or 1.) and the
+    always-on bounds. The one rule for the model's plain-torch and Pyro views, and the guide."""
+    if clamp_on is not None:
+        if config.clamp_mode == "fix":
+            clamped = torch.full_like(log_var, config.clamp_log_var)
+        else:
+            clamped = log_var.clamp_min(config.clamp_log_var)
+        log_var = clamp_on * clamped + (1 - clamp_on) * log_var
+    return torch.exp(0.5 * log_var.clamp(config.min_log_var, config.max_log_var))
+
+
+def _mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
+    """Three linear layers with ReLU between them (the paper's observation and reward nets)."""
+    return nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, n_out))
+
+
+class LinearTransition(nn.Module):
+    """``s' ~ N(A s + b[a], exp(log_var[a]))``: affine in the state and the one-hot action."""
+
+    def __init__(self, latent_dim: int, init_action_offset: float):
+        super().__init__()
+        self.A = nn.Parameter(torch.eye(latent_dim))
+        self.offset = nn.Parameter(init_action_offset * torch.randn(N_ACTIONS, latent_dim))
+        self.log_var = nn.Parameter(torch.full((N_ACTIONS, latent_dim), -3.0))
+
+    def forward(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``s [n, D]``, ``a [n]`` long -> ``(loc [n, D], log_var [n, D])``."""
+        return s @ self.A.T + self.offset[a], self.log_var[a]
+
+
+class GatedTransition(nn.Module):
+    """The Deep Markov Model's gated transition, with the one-hot action as an extra input."""
+
+    def __init__(self, latent_dim: int, hidden: int):
+        super().__init__()
+        n_in = latent_dim + N_ACTIONS
+        self.gate = nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, latent_dim))
+        self.proposal = nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, latent_dim))
+        self.lin = nn.Linear(n_in, latent_dim)
+        self.log_var_head = nn.Linear(latent_dim, latent_dim)
+        with torch.no_grad():  # start as identity plus an action offset, like the linear one
+            self.lin.weight.zero_()
+            self.lin.weight[:, :latent_dim] = torch.eye(latent_dim)
+            self.lin.bias.zero_()
+
+    def forward(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([s, F.one_hot(a, N_ACTIONS).to(s.dtype)], dim=-1)
+        g = torch.sigmoid(self.gate(x))
+        prop = self.proposal(x)
+        loc = (1 - g) * self.lin(x) + g * prop
+        return loc, self.log_var_head(F.relu(prop))
+
+
+class DelipModel(nn.Module):
+    """DELIP's ``p(s_1) p(o_1|s_1) p(r_1|s_1,a_1) prod_t p(s_t|s_{t-1},a_{t-1}) p(o_t|s_t) p(r_t|s_t,a_t)``."""
+
+    def __init__(self, config: ModelConfig | None = None):
+        super().__init__()
+        self.config = config = config or ModelConfig()
+        D = config.latent_dim
+        self.latent_dim = D
+        self.prior_loc = nn.Parameter(torch.zeros(D))
+        self.prior_log_var = nn.Parameter(torch.full((D,), 2.0 * torch.log(torch.tensor(config.init_prior_std)).item()))
+        if config.transition == "linear":
+            self.transition = LinearTransition(D, config.init_action_offset)
+        else:
+            self.transition = GatedTransition(D, config.transition_hidden)
+        self.observation = _mlp(D, config.hidden_dim, 2 * OBS_DIM)
+        self.reward = _mlp(D + N_ACTIONS, config.hidden_dim, 2)
+        # per part, 1.0 while the paper's early-training variance clamp is on (tensors: JIT traces them)
+        self.register_buffer("clamp_on", torch.zeros(len(CLAMP_PARTS)))
+        self.train_reward_only = False  # Rewards-Only: only the reward net is registered with Pyro
+
+    # ---- the variance clamp, shared by both views ---------------------------------------
+    def set_variance_clamp(self, on: bool, parts: tuple[str, ...] | None = None) -> None:
+        """Switch the clamp for ``parts`` (default: transition, observation, reward, and the prior
+        if ``config.clamp_prior``)."""
+        if parts is None:
+            parts = tuple(
+                p for p in CLAMP_PARTS
+                if (p != "prior" or self.config.clamp_prior) and (p != "transition" or self.config.clamp_transition)
+            )
+        for p in parts:
+            self.clamp_on[CLAMP_PARTS.index(p)] = 1.0 if on else 0.0
+
+    def scale_from_log_var(self, log_var: torch.Tensor, part: str) -> torch.Tensor:
+        """Standard deviation of ``part``'s distribution from a log-variance (clamp, then bounds)."""
+        return clamped_scale(log_var, self.clamp_on[CLAMP_PARTS.index(part)], self.config)
+
+    # ---- plain torch view (used by simulators; no Pyro) ------------------------------------
+    def prior_params(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(loc [D], scale [D])`` of ``p(s_1)``."""
+        return self.prior_loc, self.scale_from_log_var(self.prior_log_var, "prior")
+
+    def transition_params(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``s [n, D]``, ``a [n]`` long -> ``(loc [n, D], scale [n, D])`` of ``p(s' | s, a)``."""
+        loc, log_var = self.transition(s, a)
+        return loc, self.scale_from_log_var(log_var, "transition")
+
+    def observation_params(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``s [n, D]`` -> ``(loc [n, 3], scale [n, 3])`` of ``p(o | s)``."""
+        out = self.observation(s)
+        return out[..., :OBS_DIM], self.scale_from_log_var(out[..., OBS_DIM:], "observation")
+
+    def reward_params(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``s [n, D]``, ``a [n]`` long -> ``(loc [n], scale [n])`` of ``p(r | s, a)``."""
+        out = self.reward(torch.cat([s, F.one_hot(a, N_ACTIONS).to(s.dtype)], dim=-1))
+        return out[..., 0], self.scale_from_log_var(out[..., 1], "reward")
+
+    # ---- Pyro view ---------------------------------------------------------------------------
+    def model(
+        self,
+        observations: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor | None = None,
+        index: torch.Tensor | None = None,
+        n_total: int | None = None,
+        annealing: torch.Tensor | float = 1.0,
+        register: bool = True,
+    ) -> torch.Tensor:
+        """Pyro model over a mini-batch: ``observations [B, T, 3]``, ``actions [B, T]``, ``rewards [B, T]``.
+
+        ``rewards=None`` switches the reward site off (reward-free pretraining). ``index [B]`` are
+        the batch's episode indices among ``n_total`` (the plate subsamples and rescales).
+        Latent sites ``s_1 .. s_T`` have shape ``[B, D]``; ``annealing`` scales them (KL annealing).
+        Returns the sampled states ``[B, T, D]``. ``register=False`` scores without registering the
+        parameters with Pyro (evaluation).
+        """
+        import pyro
+        import pyro.distributions as dist
+        from pyro import poutine
+
+        if register:
+            self._register()
+        B, T = actions.shape
+        with pyro.plate("trajectories", n_total or B, subsample=index if index is not None else torch.arange(B)):
+            loc, scale = self.prior_params()
+            loc, scale = loc.expand(B, -1), scale.expand(B, -1)
+            states = []
+            for t in pyro.markov(range(T)):
+                if t > 0:
+                    loc, scale = self.transition_params(states[-1], actions[:, t - 1])
+                with poutine.scale(scale=annealing):
+                    states.append(pyro.sample(f"s_{t + 1}", dist.Normal(loc, scale).to_event(1)))
+            s = torch.stack(states, dim=1)  # [B, T, D]
+            flat = s.reshape(B * T, -1)
+            o_loc, o_scale = self.observation_params(flat)
+            pyro.sample(
+                "obs",
+                dist.Normal(o_loc.reshape(B, T, OBS_DIM), o_scale.reshape(B, T, OBS_DIM)).to_event(2),
+                obs=observations,
+            )
+            if rewards is not None:
+                r_loc, r_scale = self.reward_params(flat, actions.reshape(-1))
+                pyro.sample("reward", dist.Normal(r_loc.reshape(B, T), r_scale.reshape(B, T)).to_event(1), obs=rewards)
+        return s
+
+    def _register(self) -> None:
+        import pyro
+
+        if self.train_reward_only:
+            pyro.module("delip_reward", self.reward)
+        else:
+            pyro.module("delip_model", self)
+
+
+def load_model(path, device="cpu") -> DelipModel:
+    """The generative model of a ``delip train`` checkpoint in eval mode, without importing Pyro."""
+    from .checkpoint import CheckpointError, load_checkpoint
+
+    ck = load_checkpoint(path, "delip-model")
+    try:
+        model = DelipModel(ModelConfig(**ck["model_config"]))
+        model.load_state_dict(ck["model_state"])
+    except (KeyError, TypeError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: not a usable DELIP model checkpoint: {e}") from None
+    return model.to(device).eval()

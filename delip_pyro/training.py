@@ -1,0 +1,498 @@
+"""SVI training of the DELIP model and guide: Full-Env, reward-free pretraining, Rewards-Only.
+
+One checkpoint file holds model, guide, optimizer state, configs, epoch, history and RNG states;
+it is written atomically every ``checkpoint_every`` epochs and at the end, and ``resume`` continues
+a run exactly. A non-finite loss or parameter stops the run with :class:`NonFiniteLossError` and
+leaves the last good checkpoint as it was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pyro
+import torch
+from pyro.infer import SVI, JitTrace_ELBO, Trace_ELBO
+from pyro.optim import Adam, ClippedAdam
+
+from .checkpoint import CheckpointError, capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
+from .config import add_dataclass_arguments, dataclass_from_arguments
+from .data import BalancedBatchSampler, TrajectoryDataset
+from .guide import DelipGuide, GuideConfig
+from .io import run_metadata
+from .model import DelipModel, ModelConfig
+from .model import load_model as _load_model
+
+CHECKPOINT_KIND = "delip-model"
+
+
+class TrainingError(ValueError):
+    """Training cannot start or continue; the message says why."""
+
+
+class NonFiniteLossError(TrainingError):
+    """The loss or a parameter became NaN or infinite; the last good checkpoint is kept."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """SVI settings. Paper: Adam, batch 100, 5 reward bins, clamp 1,000 epochs. Measured here
+    (README): lr 3e-3 and KL annealing over 20 epochs from 0.1 gave the transition the right action
+    structure within minutes, where lr 1e-3 without annealing did not (lr 1e-2 was unstable)."""
+
+    mode: Literal["full", "pretrain", "rewards-only"] = "full"
+    max_epochs: int = 10000
+    time_budget_s: float = 0.0  # wall-clock budget in seconds; 0: none
+    batch_size: int = 100
+    n_bins: int = 5  # balanced mini-batches over return bins (the paper's sampler)
+    lr: float = 3e-3
+    beta1: float = 0.9
+    beta2: float = 0.999
+    clip_norm: float = 10.0  # ClippedAdam's gradient-norm clip; 0: plain Adam, no clipping
+    lr_decay: float = 1.0  # ClippedAdam's per-step learning-rate decay
+    weight_decay: float = 0.0
+    clamp_epochs: int = 1000  # epochs with every log-variance clamped (see ModelConfig.clamp_mode)
+    annealing_epochs: int = 20  # KL annealing: latent sites scaled from min_annealing to 1; 0: off
+    min_annealing: float = 0.1
+    holdout_fraction: float = 0.1
+    eval_episodes: int = 200  # held-out episodes scored each epoch (at most)
+    patience: int = 100  # stop when the held-out ELBO has not improved for this many epochs; 0: never
+    min_improvement: float = 1e-4  # nats per step, for patience
+    checkpoint_every: int = 10
+    elbo: Literal["trace", "jit"] = "trace"
+    num_threads: int = 1
+    device: str = "cpu"
+    pyro_validation: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("full", "pretrain", "rewards-only"):
+            raise ValueError(f"mode must be full, pretrain or rewards-only, got {self.mode!r}")
+        if self.elbo not in ("trace", "jit"):
+            raise ValueError(f"elbo must be 'trace' or 'jit', got {self.elbo!r}")
+        for name in ("max_epochs", "batch_size", "n_bins", "checkpoint_every", "num_threads", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("clamp_epochs", "annealing_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not 0 < self.holdout_fraction < 1:
+            raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def data_tensors(data: TrajectoryDataset, device="cpu", with_rewards: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """``(observations [N, T, 3], actions [N, T] long, rewards [N, T] or None)`` as tensors."""
+    obs = torch.as_tensor(data.observations, dtype=torch.float32, device=device)
+    act = torch.as_tensor(data.actions, dtype=torch.long, device=device)
+    rew = None
+    if with_rewards and data.rewards is not None:
+        rew = torch.as_tensor(data.rewards, dtype=torch.float32, device=device)
+    return obs, act, rew
+
+
+def build(model_config: ModelConfig, guide_config: GuideConfig) -> tuple[DelipModel, DelipGuide]:
+    """A fresh model and its guide (the guide shares the model's clamp rule)."""
+    model = DelipModel(model_config)
+    guide = DelipGuide(model_config.latent_dim, guide_config, model_config)
+    return model, guide
+
+
+def _check_finite_data(obs, act, rew) -> None:
+    for name, x in (("observations", obs), ("rewards", rew)):
+        if x is not None and not torch.isfinite(x).all():
+            idx = torch.nonzero(~torch.isfinite(x))[0].tolist()
+            raise NonFiniteLossError(f"the training data's {name} contain NaN or infinite values (first at {idx})")
+
+
+@torch.no_grad()
+def evaluate_elbo(
+    model: DelipModel,
+    guide: DelipGuide,
+    data: TrajectoryDataset,
+    seed: int = 0,
+    batch_size: int = 100,
+    use_rewards: bool | None = None,
+    num_particles: int = 1,
+) -> float:
+    """Held-out ELBO in nats per trajectory step (higher is better); deterministic for a seed.
+
+    ``use_rewards`` (default: when the data hold rewards) switches the reward site; pass False for
+    a reward-free (pretrain) model, whose reward net was never trained.
+    """
+    if use_rewards is None:
+        use_rewards = data.has_rewards
+    device = next(model.parameters()).device
+    obs, act, rew = data_tensors(data, device, with_rewards=True)
+    if use_rewards and rew is None:
+        raise TrainingError("evaluate_elbo: use_rewards=True but the data hold no rewards")
+    state = torch.get_rng_state()
+    torch.manual_seed(seed)
+    elbo = Trace_ELBO(num_particles=num_particles)
+    total = 0.0
+    n, T = act.shape
+    try:
+        for start in range(0, n, batch_size):
+            sl = slice(start, start + batch_size)
+            r = rew[sl] if rew is not None else None
+            total += elbo.loss(
+                lambda o, a, r: model.model(o, a, r if use_rewards else None, register=False),
+                lambda o, a, r: guide.guide(o, a, r, register=False),
+                obs[sl],
+                act[sl],
+                r,
+            )
+    finally:
+        torch.set_rng_state(state)
+    return -total / (n * T)
+
+
+class Trainer:
+    """Runs SVI epochs over a dataset and keeps the checkpoint file ``out`` up to date."""
+
+    def __init__(
+        self,
+        data: TrajectoryDataset,
+        out: str | Path,
+        seed: int,
+        model_config: ModelConfig | None = None,
+        guide_config: GuideConfig | None = None,
+        config: TrainConfig | None = None,
+        pretrained: str | Path | None = None,
+        resume: bool = False,
+        force: bool = False,
+        progress: bool = True,
+        log_path: str | Path | None = None,
+    ):
+        self.config = config = config or TrainConfig()
+        self.out = Path(out)
+        self.seed = seed
+        self.progress = progress
+        self.log_path = Path(log_path) if log_path else self.out.with_name(self.out.name + ".log.jsonl")
+        torch.set_num_threads(config.num_threads)
+        pyro.enable_validation(config.pyro_validation)
+        if self.out.exists() and not (resume or force):
+            raise FileExistsError(f"{self.out}: already exists; pass --resume to continue it or --force to replace it")
+        if resume and not self.out.exists():
+            raise TrainingError(f"{self.out}: cannot resume, no such checkpoint")
+        if config.mode == "full" and not data.has_rewards:
+            raise TrainingError("mode 'full' needs a dataset with rewards (use mode 'pretrain' for reward-free data)")
+        if config.mode == "rewards-only":
+            if not data.has_rewards:
+                raise TrainingError("mode 'rewards-only' needs a dataset with rewards")
+            if pretrained is None and not resume:
+                raise TrainingError("mode 'rewards-only' needs --pretrained CKPT (a pretrain or full checkpoint)")
+        self.device = torch.device(config.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise TrainingError("--device cuda was asked for, but no CUDA device is available")
+
+        resumed = load_checkpoint(self.out, CHECKPOINT_KIND) if resume else None
+        if resumed is not None:
+            if resumed["seed"] != seed:
+                raise TrainingError(f"{self.out}: was trained with seed {resumed['seed']}, not {seed}")
+            model_config = ModelConfig(**resumed["model_config"])
+            guide_config = GuideConfig(**resumed["guide_config"])
+            self.pretrained_path = resumed.get("pretrained")
+        elif config.mode == "rewards-only":
+            pre = load_checkpoint(pretrained, CHECKPOINT_KIND)
+            model_config = ModelConfig(**pre["model_config"])
+            guide_config = GuideConfig(**pre["guide_config"])
+            self.pretrained_path = str(pretrained)
+        else:
+            model_config = model_config or ModelConfig()
+            guide_config = guide_config or GuideConfig()
+            if config.mode == "pretrain" and guide_config.reward_input:
+                guide_config = GuideConfig(**dict(guide_config.to_dict(), reward_input=False))
+            self.pretrained_path = None
+        self.model_config, self.guide_config = model_config, guide_config
+
+        torch.manual_seed(seed)
+        np.random.seed(seed)
+        self.model, self.guide = build(model_config, guide_config)
+        if resumed is None and config.mode == "rewards-only":
+            self.model.load_state_dict(pre["model_state"])
+            self.guide.load_state_dict(pre["guide_state"])
+        self.model.to(self.device)
+        self.guide.to(self.device)
+
+        self.train_data, self.heldout_data = data.split(config.holdout_fraction, seed=seed)
+        self.use_rewards = config.mode != "pretrain"
+        self.obs, self.act, self.rew = data_tensors(self.train_data, self.device, with_rewards=self.use_rewards)
+        n_eval = min(config.eval_episodes, self.heldout_data.n_episodes)
+        self.eval_data = self.heldout_data.subset(slice(0, n_eval))
+        # pretraining ignores rewards, so its batches are uniform (as the paper's footnote says)
+        balanced = self.use_rewards and self.train_data.has_rewards
+        returns = self.train_data.returns() if balanced else np.zeros(self.train_data.n_episodes)
+        self.sampler = BalancedBatchSampler(returns, config.batch_size, config.n_bins, seed=seed)
+        if config.mode == "rewards-only":
+            self.model.train_reward_only = True
+            for p in self.model.parameters():
+                p.requires_grad_(False)
+            for p in self.model.reward.parameters():
+                p.requires_grad_(True)
+            for p in self.guide.parameters():
+                p.requires_grad_(False)
+        self.optim = self._make_optim()
+        self.epoch = 0
+        self.step = 0
+        self.history: list[dict] = []
+        self.best_heldout = -math.inf
+        self.stale_epochs = 0
+        self.elapsed_s = 0.0
+        self.stop_reason = None
+        pyro.clear_param_store()
+        if resumed is not None:
+            self._restore(resumed)
+        self.svi = SVI(self._model_fn, self._guide_fn, self.optim, JitTrace_ELBO() if config.elbo == "jit" else Trace_ELBO())
+
+    # ---- pieces -----------------------------------------------------------------------------
+    def _make_optim(self):
+        c = self.config
+        args = {"lr": c.lr, "betas": (c.beta1, c.beta2), "weight_decay": c.weight_decay}
+        if c.clip_norm > 0:
+            return ClippedAdam(dict(args, clip_norm=c.clip_norm, lrd=c.lr_decay))
+        return Adam(args)
+
+    # (tensors positional, constants as keywords: what JitTrace_ELBO can trace)
+    def _model_fn(self, obs, act, index, annealing, rew=None, *, n_total):
+        return self.model.model(obs, act, rew, index=index, n_total=n_total, annealing=annealing)
+
+    def _guide_fn(self, obs, act, index, annealing, rew=None, *, n_total):
+        return self.guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing, register=self.config.mode != "rewards-only")
+
+    def _step_context(self):
+        if self.config.elbo != "jit":
+            return contextlib.nullcontext()
+        # torch's default JIT executor spends minutes optimising the unrolled graph; this one does not
+        return torch.jit.optimized_execution(False)
+
+    def _annealing(self, epoch: int) -> float:
+        c = self.config
+        if c.annealing_epochs == 0:
+            return 1.0
+        return min(1.0, c.min_annealing + (1.0 - c.min_annealing) * epoch / c.annealing_epochs)
+
+    def _set_clamp(self, epoch: int) -> None:
+        on = epoch < self.config.clamp_epochs
+        if self.config.mode == "rewards-only":
+            self.model.set_variance_clamp(on, parts=("reward",))
+        else:
+            self.model.set_variance_clamp(on)
+            self.guide.set_variance_clamp(on)
+
+    def _params_finite(self) -> bool:
+        return all(torch.isfinite(p).all() for p in list(self.model.parameters()) + list(self.guide.parameters()))
+
+    def state(self) -> dict:
+        return {
+            "seed": self.seed,
+            "mode": self.config.mode,
+            "model_config": self.model_config.to_dict(),
+            "guide_config": self.guide_config.to_dict(),
+            "train_config": self.config.to_dict(),
+            "model_state": {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()},
+            "guide_state": {k: v.detach().cpu().clone() for k, v in self.guide.state_dict().items()},
+            "optim_state": self.optim.get_state(),
+            "epoch": self.epoch,
+            "step": self.step,
+            "history": self.history,
+            "best_heldout": self.best_heldout,
+            "stale_epochs": self.stale_epochs,
+            "elapsed_s": self.elapsed_s,
+            "stop_reason": self.stop_reason,
+            "sampler": self.sampler.state_dict(),
+            "rng": capture_rng_state(),
+            "pretrained": self.pretrained_path,
+            "data": {k: self.train_data.metadata.get(k) for k in ("seed", "policy", "env")}
+            | {"episodes": self.train_data.n_episodes + self.heldout_data.n_episodes},
+            "metadata": run_metadata(self.seed, self.config.to_dict(), model=self.model_config.to_dict(), guide=self.guide_config.to_dict()),
+        }
+
+    def save(self) -> None:
+        if not self._params_finite():
+            raise NonFiniteLossError(f"parameters are not finite at epoch {self.epoch}; {self.out} was not overwritten")
+        save_checkpoint(self.out, CHECKPOINT_KIND, self.state())
+
+    def _restore(self, ck: dict) -> None:
+        self.model.load_state_dict(ck["model_state"])
+        self.guide.load_state_dict(ck["guide_state"])
+        self.optim.set_state(ck["optim_state"])
+        self.epoch, self.step = ck["epoch"], ck["step"]
+        self.history = list(ck["history"])
+        self.best_heldout, self.stale_epochs = ck["best_heldout"], ck["stale_epochs"]
+        self.elapsed_s = ck["elapsed_s"]
+        self.sampler.load_state_dict(ck["sampler"])
+        restore_rng_state(ck["rng"])
+
+    def _log(self, row: dict, fresh: bool) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log_path, "w" if fresh else "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    # ---- the loop ---------------------------------------------------------------------------
+    def run(self, max_epochs: int | None = None) -> dict:
+        """Train until ``max_epochs`` (default: the config's), the time budget or convergence."""
+        c = self.config
+        max_epochs = c.max_epochs if max_epochs is None else max_epochs
+        _check_finite_data(self.obs, self.act, self.rew)
+        n_total, T = self.act.shape
+        steps_per_epoch = len(self.sampler)
+        fresh_log = self.epoch == 0
+        t_start = time.perf_counter() - self.elapsed_s
+        bar = None
+        if self.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=max_epochs, initial=self.epoch, unit="epoch", dynamic_ncols=True)
+        self.stop_reason = None
+        # this run's modules own the parameter names (the optimizer keeps its state per tensor)
+        pyro.clear_param_store()
+        try:
+            while self.epoch < max_epochs:
+                self._set_clamp(self.epoch)
+                ann = torch.tensor(self._annealing(self.epoch), device=self.device)
+                losses = []
+                for idx in self.sampler:
+                    index = torch.as_tensor(idx, device=self.device)
+                    args = (self.obs[index], self.act[index], index, ann)
+                    if self.rew is not None:
+                        args += (self.rew[index],)
+                    with self._step_context():
+                        loss = self.svi.step(*args, n_total=n_total)
+                    self.step += 1
+                    if not math.isfinite(loss):
+                        raise NonFiniteLossError(
+                            f"the loss became {loss} at epoch {self.epoch + 1}, step {self.step}; "
+                            f"stopped, and the last good checkpoint {self.out} was kept"
+                        )
+                    losses.append(loss)
+                if not self._params_finite():
+                    raise NonFiniteLossError(
+                        f"parameters became NaN or infinite at epoch {self.epoch + 1}; stopped, "
+                        f"and the last good checkpoint {self.out} was kept"
+                    )
+                self.epoch += 1
+                train_elbo = -float(np.mean(losses)) / (n_total * T)
+                held = evaluate_elbo(self.model, self.guide, self.eval_data, seed=self.seed + self.epoch, use_rewards=self.use_rewards)
+                self.elapsed_s = time.perf_counter() - t_start
+                if not math.isfinite(held):
+                    raise NonFiniteLossError(f"the held-out ELBO became {held} at epoch {self.epoch}; the last good checkpoint {self.out} was kept")
+                if held > self.best_heldout + c.min_improvement:
+                    self.best_heldout, self.stale_epochs = held, 0
+                else:
+                    self.stale_epochs += 1
+                row = {
+                    "epoch": self.epoch,
+                    "step": self.step,
+                    "train_elbo_per_step": train_elbo,
+                    "heldout_elbo_per_step": held,
+                    "clamped": self.epoch - 1 < c.clamp_epochs,
+                    "annealing": float(ann),
+                    "elapsed_s": round(self.elapsed_s, 2),
+                    "seconds_per_step": round(self.elapsed_s / max(1, self.step), 4),
+                }
+                self.history.append(row)
+                self._log(row, fresh_log)
+                fresh_log = False
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(train=f"{train_elbo:.3f}", heldout=f"{held:.3f}", s_step=f"{row['seconds_per_step']:.3f}")
+                if c.patience and self.stale_epochs >= c.patience:
+                    self.stop_reason = f"converged: held-out ELBO did not improve for {c.patience} epochs"
+                elif c.time_budget_s and self.elapsed_s >= c.time_budget_s:
+                    self.stop_reason = f"time budget of {c.time_budget_s:.0f} s reached"
+                if self.stop_reason or self.epoch % c.checkpoint_every == 0:
+                    self.save()
+                if self.stop_reason:
+                    break
+            else:
+                self.stop_reason = f"max_epochs ({max_epochs}) reached"
+            self.save()
+        finally:
+            if bar is not None:
+                bar.close()
+        return {
+            "epochs": self.epoch,
+            "steps": self.step,
+            "stop_reason": self.stop_reason,
+            "heldout_elbo_per_step": self.history[-1]["heldout_elbo_per_step"] if self.history else None,
+            "elapsed_s": self.elapsed_s,
+            "seconds_per_step": self.elapsed_s / max(1, self.step),
+            "checkpoint": str(self.out),
+        }
+
+
+# ---- loading ------------------------------------------------------------------------------------
+def load_model_and_guide(path: str | Path, device="cpu") -> tuple[DelipModel, DelipGuide, dict]:
+    """``(model, guide, checkpoint dict)`` from a training checkpoint, both in eval mode."""
+    ck = load_checkpoint(path, CHECKPOINT_KIND)
+    try:
+        model, guide = build(ModelConfig(**ck["model_config"]), GuideConfig(**ck["guide_config"]))
+        model.load_state_dict(ck["model_state"])
+        guide.load_state_dict(ck["guide_state"])
+    except (KeyError, TypeError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: not a usable DELIP model checkpoint: {e}") from None
+    model.to(device).eval()
+    guide.to(device).eval()
+    return model, guide, ck
+
+
+def load_model(path: str | Path, device="cpu") -> DelipModel:
+    """The generative model of a training checkpoint, in eval mode (plain-torch methods ready).
+    The same as :func:`delip_pyro.model.load_model`, which needs no Pyro."""
+    return _load_model(path, device)
+
+
+# ---- command line -------------------------------------------------------------------------------
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .cli import CommandError
+
+    data = TrajectoryDataset.load(args.data)
+    try:
+        trainer = Trainer(
+            data,
+            args.out,
+            args.seed,
+            dataclass_from_arguments(ModelConfig, args, prefix="model"),
+            dataclass_from_arguments(GuideConfig, args, prefix="guide"),
+            dataclass_from_arguments(TrainConfig, args),
+            pretrained=args.pretrained,
+            resume=args.resume,
+            force=args.force,
+            progress=not args.no_progress,
+        )
+        summary = trainer.run()
+    except (CheckpointError, TrainingError) as e:
+        raise CommandError(str(e)) from None
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="training dataset (.npz from `delip collect`)")
+    p.add_argument("--seed", type=int, required=True, help="random seed")
+    p.add_argument("--out", required=True, help="checkpoint file to write (e.g. runs/x/model.pt)")
+    p.add_argument("--pretrained", default=None, help="mode rewards-only: the reward-free (pretrain) checkpoint")
+    p.add_argument("--resume", action="store_true", help="continue the run stored in --out")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_dataclass_arguments(p, TrainConfig, title="training (SVI)")
+    add_dataclass_arguments(p, ModelConfig, prefix="model", title="generative model")
+    add_dataclass_arguments(p, GuideConfig, prefix="guide", title="guide")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("train", help="fit the DELIP model and guide with SVI (Full-Env, pretrain, Rewards-Only)")
+    add_train_arguments(p)
+    p.set_defaults(func=_cmd_train)

@@ -1,0 +1,82 @@
+"""The model-quality target: Full-Env on 8,000 random-policy episodes, per seed: doors found, goal
+reward found, minutes. Each seed collects its own data, trains within a wall-clock budget and is
+scored on fresh held-out episodes by ``delip_pyro.diagnostics.evaluate_model``.
+
+    flock /tmp/delip-bench.lock python scripts/bench_model_quality.py --seeds 0 1 2 3 4 --budget-s 900 --out runs/quality
+
+Training options not given here keep the defaults of ``delip train``; pass others as JSON, e.g.
+``--train '{"lr": 0.003}' --model '{"latent_dim": 2}'``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+from delip_pyro.data import collect_random
+from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model, plot_diagnostic
+from delip_pyro.guide import GuideConfig
+from delip_pyro.io import atomic_write_json, run_metadata
+from delip_pyro.model import ModelConfig
+from delip_pyro.training import TrainConfig, Trainer, load_model_and_guide
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    p.add_argument("--episodes", type=int, default=8000)
+    p.add_argument("--budget-s", type=float, default=900.0, help="training wall-clock budget per seed")
+    p.add_argument("--out", default="runs/quality", help="folder for checkpoints and results")
+    p.add_argument("--train", default="{}", help="JSON of TrainConfig overrides")
+    p.add_argument("--model", default="{}", help="JSON of ModelConfig overrides")
+    p.add_argument("--guide", default="{}", help="JSON of GuideConfig overrides")
+    p.add_argument("--eval-episodes", type=int, default=500)
+    p.add_argument("--resume", action="store_true", help="continue seeds whose checkpoints exist")
+    p.add_argument("--force", action="store_true")
+    args = p.parse_args(argv)
+    warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+    out = Path(args.out)
+    tc = TrainConfig(**{"time_budget_s": args.budget_s, **json.loads(args.train)})
+    mc, gc = ModelConfig(**json.loads(args.model)), GuideConfig(**json.loads(args.guide))
+    rows = []
+    for seed in args.seeds:
+        ck = out / f"seed{seed}.pt"
+        data = collect_random(args.episodes, seed=seed)
+        t0 = time.perf_counter()
+        resume = args.resume and ck.exists()
+        summary = Trainer(data, ck, seed, mc, gc, tc, resume=resume, force=args.force, progress=True).run()
+        minutes = (time.perf_counter() - t0) / 60
+        model, guide, _ = load_model_and_guide(ck)
+        held = collect_random(args.eval_episodes, seed=HELDOUT_SEED_OFFSET + seed)
+        res = evaluate_model(model, guide, held, DiagnosticConfig(), seed=seed)
+        plot_diagnostic(res, out / f"seed{seed}.png")
+        res.pop("grid")
+        row = {
+            "seed": seed,
+            "doors_found": res["doors_found"],
+            "goal_reward_found": res["goal_reward_found"],
+            "r2": round(res["alignment"]["r2_position_on_latent"], 3),
+            "heldout_elbo_per_step": round(res["heldout_elbo_per_step"], 3),
+            "k_step_accuracy": res["k_step_accuracy"],
+            "no_door_baseline_accuracy": res["no_door_baseline_accuracy"],
+            "minutes": round(minutes, 2),
+            "epochs": summary["epochs"],
+            "s_per_step": round(summary["seconds_per_step"], 3),
+            "stop_reason": summary["stop_reason"],
+        }
+        rows.append(row)
+        atomic_write_json(out / f"seed{seed}.json", res)
+        print(json.dumps(row), flush=True)
+    ok = sum(r["doors_found"] == 4 and r["goal_reward_found"] for r in rows)
+    print(f"all 4 doors and the goal reward: {ok} of {len(rows)} seeds; doors per seed {[r['doors_found'] for r in rows]}")
+    atomic_write_json(out / "summary.json", {"rows": rows, "successes": ok, **run_metadata(None, {"train": tc.to_dict(), "model": mc.to_dict(), "guide": gc.to_dict()}, seeds=args.seeds)})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

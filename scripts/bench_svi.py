@@ -1,0 +1,106 @@
+"""Seconds per SVI step (batch 100, T = 100) and per epoch over 8,000 episodes, Trace vs JitTrace ELBO.
+
+    flock /tmp/delip-bench.lock python scripts/bench_svi.py [--steps 20] [--threads 1] [--combiner residual full]
+
+An epoch is measured directly (one pass of balanced mini-batches over 8,000 episodes) unless
+--no-epoch. JIT runs under ``torch.jit.optimized_execution(False)`` (the default executor spent
+minutes optimising the unrolled graph).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+
+import pyro
+import torch
+from pyro.infer import SVI, JitTrace_ELBO, Trace_ELBO
+from pyro.optim import ClippedAdam
+
+from delip_pyro.data import BalancedBatchSampler, collect_random
+from delip_pyro.guide import GuideConfig
+from delip_pyro.model import ModelConfig
+from delip_pyro.training import build, data_tensors
+
+
+def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoch: bool, seed: int) -> dict:
+    torch.manual_seed(seed)
+    pyro.clear_param_store()
+    model, guide = build(ModelConfig(latent_dim=latent_dim), GuideConfig(combiner=combiner))
+    model.set_variance_clamp(True)
+    guide.set_variance_clamp(True)
+    obs, act, rew = data_tensors(data)
+    N = obs.shape[0]
+    ann = torch.tensor(1.0)
+
+    def m(o, a, idx, an, r, *, n_total):
+        return model.model(o, a, r, index=idx, n_total=n_total, annealing=an)
+
+    def g(o, a, idx, an, r, *, n_total):
+        return guide.guide(o, a, r, index=idx, n_total=n_total, annealing=an)
+
+    svi = SVI(m, g, ClippedAdam({"lr": 1e-3, "clip_norm": 10.0}), JitTrace_ELBO() if elbo_name == "jit" else Trace_ELBO())
+    sampler = BalancedBatchSampler(data.returns(), 100, 5, seed=seed)
+
+    def step():
+        idx = torch.as_tensor(sampler.sample())
+        return svi.step(obs[idx], act[idx], idx, ann, rew[idx], n_total=N)
+
+    with torch.jit.optimized_execution(False):
+        t0 = time.perf_counter()
+        step()
+        first = time.perf_counter() - t0
+        for _ in range(2):
+            step()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            step()
+        per_step = (time.perf_counter() - t0) / steps
+        out = {"elbo": elbo_name, "combiner": combiner, "latent_dim": latent_dim, "first_step_s": round(first, 3), "s_per_step": round(per_step, 4)}
+        if epoch:
+            t0 = time.perf_counter()
+            for _ in range(len(sampler)):
+                step()
+            out["s_per_epoch_8000"] = round(time.perf_counter() - t0, 2)
+            out["steps_per_epoch"] = len(sampler)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--episodes", type=int, default=8000)
+    p.add_argument("--latent-dim", type=int, default=1)
+    p.add_argument("--combiner", nargs="+", default=["residual", "full"], choices=["residual", "full"])
+    p.add_argument("--elbo", nargs="+", default=["trace", "jit"], choices=["trace", "jit"])
+    p.add_argument("--no-epoch", action="store_true", help="skip the full-epoch measurement")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    pyro.enable_validation(False)
+    warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+    data = collect_random(args.episodes, seed=args.seed)
+    rows = []
+    print(f"batch 100, T = {data.n_steps}, {args.threads} thread(s), {args.episodes} episodes per epoch")
+    for combiner in args.combiner:
+        for elbo in args.elbo:
+            r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed)
+            rows.append(r)
+            print(
+                f"{combiner:9s} {elbo:6s} {r['s_per_step']:.4f} s/step (first step {r['first_step_s']:.2f} s)"
+                + (f", {r['s_per_epoch_8000']:.1f} s/epoch ({r['steps_per_epoch']} steps)" if "s_per_epoch_8000" in r else ""),
+                flush=True,
+            )
+    if args.json:
+        from delip_pyro.io import atomic_write_json, run_metadata
+
+        atomic_write_json(args.json, {"results": rows, **run_metadata(args.seed, vars(args))})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

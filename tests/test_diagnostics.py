@@ -1,0 +1,93 @@
+"""The model-quality diagnostic: door counting, monotone alignment, k-step accuracy, the CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from delip_pyro.cli import main
+from delip_pyro.data import collect_random
+from delip_pyro.diagnostics import align, count_doors, k_step_accuracy
+from delip_pyro.envs import DoorsConfig, DoorsPOMDP
+
+X = np.round(np.arange(-15, 15 + 1e-9, 0.1), 6)
+DOORS = DoorsConfig().doors
+
+
+def test_true_signal_finds_all_four_doors():
+    door = DoorsPOMDP().signal_means(X)[:, 2]
+    r = count_doors(X, door, DOORS)
+    assert r["doors_found"] == 4 and r["spurious_door_regions"] == 0
+
+
+def test_missing_and_merged_doors_are_not_counted():
+    # the paper's failure: the door at -6 missing, 6 to 12 merged into one wide region
+    door = ((np.abs(X + 12) < 1) | ((X > 5) & (X < 13))).astype(float)
+    r = count_doors(X, door, DOORS)
+    assert r["doors_found"] == 1 and r["found_doors"] == [-12.0]
+    shifted = DoorsPOMDP().signal_means(X + 3.0)[:, 2]  # every door 3 units off
+    assert count_doors(X, shifted, DOORS)["doors_found"] == 0
+
+
+def test_affine_alignment_recovers_an_affine_latent():
+    rng = np.random.default_rng(0)
+    pos = rng.uniform(-15, 15, size=(20, 30))
+    states = (-2.0 * pos + 1.0)[..., None]
+    al = align(states, pos, "affine")
+    assert al.r2 > 0.999
+    assert np.allclose(al.to_latent(np.array([0.0, 5.0]))[:, 0], [1.0, -9.0])
+    noise = rng.normal(size=(20, 30, 1))  # a latent that ignores position
+    assert align(noise, pos, "affine").r2 < 0.05
+
+
+def test_isotonic_alignment_inverts_a_monotone_latent():
+    rng = np.random.default_rng(1)
+    pos = rng.uniform(-15, 15, size=(40, 25))
+    states = np.tanh(pos / 10.0)[..., None]
+    al = align(states, pos, "isotonic")
+    grid = np.array([-10.0, 0.0, 10.0])
+    assert np.allclose(al.to_latent(grid)[:, 0], np.tanh(grid / 10.0), atol=0.02)
+
+
+class _TrueModel:
+    """The real dynamics in the model's plain-torch interface, latent = position."""
+
+    def transition_params(self, s, a):
+        step = torch.tensor([-1.0, 1.0, 0.0])[a].unsqueeze(-1)
+        return (s + step).clamp(-15, 15), torch.full_like(s, 0.1)
+
+    def observation_params(self, s):
+        m = torch.as_tensor(DoorsPOMDP().signal_means(s[:, 0].numpy()), dtype=torch.float32)
+        return m, torch.full_like(m, 0.1)
+
+
+def test_k_step_accuracy_of_the_true_dynamics_beats_the_no_door_baseline():
+    d = collect_random(40, seed=5, n_steps=40)
+    s = torch.as_tensor(d.positions).unsqueeze(-1)
+    obs, act = torch.as_tensor(d.observations), torch.as_tensor(d.actions)
+    acc1 = k_step_accuracy(_TrueModel(), s, obs, act, 1)
+    acc10 = k_step_accuracy(_TrueModel(), s, obs, act, 10)
+    baseline = float(((obs > 0.5).sum(-1) == 0).float().mean())
+    assert acc1 > 0.97 and acc10 > baseline + 0.05
+
+
+def test_train_and_evaluate_model_commands(tmp_path):
+    data = tmp_path / "d.npz"
+    assert main(["collect", "--episodes", "30", "--steps", "12", "--seed", "2", "--out", str(data)]) == 0
+    ck = tmp_path / "m.pt"
+    args = ["train", "--data", str(data), "--seed", "1", "--out", str(ck), "--max-epochs", "2", "--batch-size", "10", "--no-progress"]
+    assert main(args) == 0
+    assert main(args) == 2  # refuses to overwrite without --force or --resume
+    out = tmp_path / "eval.json"
+    assert main(["evaluate-model", "--model", str(ck), "--out", str(out), "--episodes", "20"]) == 0
+    r = json.loads(out.read_text())
+    assert 0 <= r["doors_found"] <= 4 and isinstance(r["goal_reward_found"], bool)
+    assert set(r["k_step_accuracy"]) == {"0", "1", "5", "10"} and 0.0 <= r["no_door_baseline_accuracy"] <= 1.0
+    assert (tmp_path / "eval.png").stat().st_size > 1000
+    assert main(["evaluate-model", "--model", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "e2.json")]) == 2
+
+
+def test_a_wide_blur_near_a_door_is_not_a_door():
+    blur = ((X > 11) & (X <= 15)).astype(float)  # "on" over 4 units, centred 1 from the door at 12
+    assert count_doors(X, blur, DOORS)["doors_found"] == 0

@@ -1,0 +1,130 @@
+"""Shapes and sites of the DELIP model and guide; the plain-torch and Pyro views agree."""
+
+import math
+
+import pyro
+import pytest
+import torch
+from pyro import poutine
+
+from delip_pyro.data import collect_random
+from delip_pyro.guide import GuideConfig
+from delip_pyro.model import ModelConfig
+from delip_pyro.training import build, data_tensors
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return data_tensors(collect_random(6, seed=3, n_steps=12))
+
+
+@pytest.mark.parametrize("D", [1, 3])
+@pytest.mark.parametrize("combiner", ["residual", "full"])
+def test_every_model_latent_is_in_the_guide_with_matching_shape(batch, D, combiner):
+    obs, act, rew = batch
+    model, guide = build(ModelConfig(latent_dim=D), GuideConfig(combiner=combiner))
+    pyro.clear_param_store()
+    g_tr = poutine.trace(guide.guide).get_trace(obs, act, rew)
+    m_tr = poutine.trace(poutine.replay(model.model, trace=g_tr)).get_trace(obs, act, rew)
+    latents = [n for n, s in m_tr.nodes.items() if s["type"] == "sample" and not s["is_observed"] and n != "trajectories"]
+    assert latents == [f"s_{t + 1}" for t in range(12)]
+    for name in latents:
+        assert name in g_tr.nodes, name
+        assert g_tr.nodes[name]["value"].shape == m_tr.nodes[name]["value"].shape == (6, D)
+        assert m_tr.nodes[name]["fn"].event_shape == g_tr.nodes[name]["fn"].event_shape == (D,)
+    assert m_tr.nodes["obs"]["value"].shape == (6, 12, 3)
+    assert m_tr.nodes["reward"]["value"].shape == (6, 12)
+    m_tr.compute_log_prob()
+    g_tr.compute_log_prob()
+    for tr in (m_tr, g_tr):
+        assert all(math.isfinite(s["log_prob_sum"].item()) for n, s in tr.nodes.items() if n.startswith("s_") or n in ("obs", "reward"))
+
+
+def test_reward_site_switches_off(batch):
+    obs, act, _ = batch
+    model, _ = build(ModelConfig(), GuideConfig())
+    tr = poutine.trace(model.model).get_trace(obs, act, None)
+    assert "reward" not in tr.nodes and "obs" in tr.nodes
+
+
+@pytest.mark.parametrize("clamp_mode", ["fix", "floor"])
+def test_plain_torch_view_equals_pyro_view_with_and_without_clamp(batch, clamp_mode):
+    obs, act, rew = batch
+    model, _ = build(ModelConfig(latent_dim=2, clamp_mode=clamp_mode), GuideConfig())
+    with torch.no_grad():
+        model.observation[-1].weight[3:] = 0.0
+        model.observation[-1].bias[3:] = -5.0  # a variance well below the clamp
+    for on in (True, False):
+        model.set_variance_clamp(on)
+        tr = poutine.trace(model.model).get_trace(obs, act, rew)
+        s1, s2 = tr.nodes["s_1"]["value"], tr.nodes["s_2"]["value"]
+        loc, scale = model.transition_params(s1, act[:, 0])
+        fn = tr.nodes["s_2"]["fn"].base_dist
+        assert torch.equal(fn.loc, loc) and torch.equal(fn.scale, scale)
+        p_loc, p_scale = model.prior_params()
+        assert torch.equal(tr.nodes["s_1"]["fn"].base_dist.loc, p_loc.expand(6, -1))
+        o_loc, o_scale = model.observation_params(torch.stack([tr.nodes[f"s_{t + 1}"]["value"] for t in range(12)], 1).reshape(-1, 2))
+        assert torch.allclose(tr.nodes["obs"]["fn"].base_dist.scale.reshape(-1, 3), o_scale, atol=1e-6)
+        r_loc, r_scale = model.reward_params(s2, act[:, 1])
+        assert torch.allclose(tr.nodes["reward"]["fn"].base_dist.loc[:, 1], r_loc, atol=1e-6)
+        clamp_std = math.exp(-1.5)
+        if on and clamp_mode == "fix":
+            assert torch.allclose(o_scale, torch.full_like(o_scale, clamp_std)) and torch.allclose(scale, torch.full_like(scale, clamp_std))
+        elif on:
+            assert (o_scale >= clamp_std - 1e-6).all()
+        else:
+            assert torch.allclose(o_scale, torch.full_like(o_scale, math.exp(-2.5)))
+
+
+def test_plain_methods_shapes():
+    model, _ = build(ModelConfig(latent_dim=2), GuideConfig())
+    s, a = torch.randn(7, 2), torch.tensor([0, 1, 2, 0, 1, 2, 0])
+    assert [x.shape for x in model.prior_params()] == [(2,), (2,)]
+    assert [x.shape for x in model.transition_params(s, a)] == [(7, 2), (7, 2)]
+    assert [x.shape for x in model.observation_params(s)] == [(7, 3), (7, 3)]
+    assert [x.shape for x in model.reward_params(s, a)] == [(7,), (7,)]
+    assert model.latent_dim == 2
+
+
+def test_residual_guide_scores_replayed_values_exactly(batch):
+    obs, act, rew = batch
+    _, guide = build(ModelConfig(latent_dim=2), GuideConfig(combiner="residual"))
+    tr = poutine.trace(guide.guide).get_trace(obs, act, rew)
+    prev = guide.s0.expand(6, -1)
+    for t in range(12):
+        site = tr.nodes[f"s_{t + 1}"]
+        cached = site["fn"].log_prob(site["value"])
+        fresh = site["fn"].log_prob(site["value"].clone())  # not the cached tensor: scored from scratch
+        assert torch.allclose(cached, fresh, atol=1e-5)
+        assert torch.allclose(site["fn"]._inc.log_prob(site["value"] - prev), fresh, atol=1e-5)
+        prev = site["value"]
+
+
+def test_a_fitted_model_loads_and_runs_without_pyro(tmp_path):
+    import subprocess
+    import sys
+
+    from delip_pyro.checkpoint import save_checkpoint
+    from delip_pyro.model import DelipModel
+
+    m = DelipModel(ModelConfig(latent_dim=2))
+    save_checkpoint(tmp_path / "m.pt", "delip-model", {"model_config": m.config.to_dict(), "model_state": m.state_dict()})
+    code = (
+        "import sys, torch; from delip_pyro.model import load_model; m = load_model(sys.argv[1]);"
+        "loc, scale = m.transition_params(torch.zeros(3, 2), torch.tensor([0, 1, 2]));"
+        "assert loc.shape == (3, 2) and not m.training; assert 'pyro' not in sys.modules, 'pyro was imported'"
+    )
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "m.pt")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_clamp_can_leave_the_transition_free():
+    model, guide = build(ModelConfig(latent_dim=1, clamp_transition=False), GuideConfig(clamp_guide=False))
+    with torch.no_grad():
+        model.transition.log_var.fill_(-6.0)
+    model.set_variance_clamp(True)
+    guide.set_variance_clamp(True)
+    s, a = torch.zeros(3, 1), torch.tensor([0, 1, 2])
+    assert torch.allclose(model.transition_params(s, a)[1], torch.full((3, 1), math.exp(-3.0)))
+    assert torch.allclose(model.observation_params(s)[1], torch.full((3, 3), math.exp(-1.5)))
+    assert guide.clamp_on.item() == 0.0

@@ -1,0 +1,120 @@
+"""SVI training: the ELBO improves, checkpoints round-trip, resume is exact, NaN safety, Rewards-Only."""
+
+import math
+
+import pytest
+import torch
+
+from delip_pyro.checkpoint import load_checkpoint
+from delip_pyro.data import collect_random
+from delip_pyro.guide import GuideConfig
+from delip_pyro.model import DelipModel, ModelConfig
+from delip_pyro.training import (
+    NonFiniteLossError,
+    TrainConfig,
+    Trainer,
+    TrainingError,
+    evaluate_elbo,
+    load_model,
+    load_model_and_guide,
+)
+
+SMALL = dict(batch_size=10, checkpoint_every=1, eval_episodes=10, clamp_epochs=1, patience=0)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return collect_random(50, seed=11, n_steps=15)
+
+
+def _trainer(data, path, **kw):
+    extra = {k: kw.pop(k) for k in list(kw) if k in ("pretrained", "resume", "force")}
+    cfg = TrainConfig(**{**SMALL, **kw})
+    return Trainer(data, path, seed=4, model_config=ModelConfig(hidden_dim=32), guide_config=GuideConfig(combiner_hidden=16), config=cfg, progress=False, **extra)
+
+
+def test_elbo_improves_on_a_small_dataset(data, tmp_path):
+    tr = _trainer(data, tmp_path / "m.pt", lr=3e-3, max_epochs=15)
+    before = evaluate_elbo(tr.model, tr.guide, tr.train_data, seed=0)
+    tr.run()
+    after = evaluate_elbo(tr.model, tr.guide, tr.train_data, seed=0)
+    assert after > before + 1.0, (before, after)
+    assert len(tr.history) == 15 and all(math.isfinite(h["heldout_elbo_per_step"]) for h in tr.history)
+    assert (tmp_path / "m.pt.log.jsonl").read_text().count("\n") == 15
+
+
+def test_checkpoint_round_trip_reproduces_the_elbo_exactly(data, tmp_path):
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=2)
+    tr.run()
+    model, guide, ck = load_model_and_guide(tmp_path / "m.pt")
+    assert not model.training and ck["epoch"] == 2
+    assert evaluate_elbo(model, guide, tr.heldout_data, seed=3) == evaluate_elbo(tr.model, tr.guide, tr.heldout_data, seed=3)
+    m = load_model(tmp_path / "m.pt")
+    assert isinstance(m, DelipModel) and m.latent_dim == ModelConfig().latent_dim
+    s = torch.zeros(4, m.latent_dim)
+    assert torch.equal(m.observation_params(s)[0], tr.model.observation_params(s)[0])
+
+
+def test_resume_continues_identically(data, tmp_path):
+    straight = _trainer(data, tmp_path / "a.pt", max_epochs=3)
+    straight.run()
+    first = _trainer(data, tmp_path / "b.pt", max_epochs=3)
+    first.run(max_epochs=2)
+    resumed = _trainer(data, tmp_path / "b.pt", max_epochs=3, resume=True)
+    assert resumed.epoch == 2
+    resumed.run()
+    a, b = load_checkpoint(tmp_path / "a.pt"), load_checkpoint(tmp_path / "b.pt")
+    for key in ("model_state", "guide_state"):
+        for name in a[key]:
+            assert torch.equal(a[key][name], b[key][name]), (key, name)
+    assert [h["heldout_elbo_per_step"] for h in a["history"]] == [h["heldout_elbo_per_step"] for h in b["history"]]
+
+
+def test_refuses_to_overwrite_without_force(data, tmp_path):
+    (tmp_path / "m.pt").write_bytes(b"precious")
+    with pytest.raises(FileExistsError):
+        _trainer(data, tmp_path / "m.pt", max_epochs=1)
+    assert (tmp_path / "m.pt").read_bytes() == b"precious"
+
+
+def test_nan_in_data_stops_and_keeps_the_checkpoint(data, tmp_path):
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=2)
+    tr.run(max_epochs=1)
+    before = (tmp_path / "m.pt").read_bytes()
+    tr.obs[0, 3, 1] = float("nan")
+    with pytest.raises(NonFiniteLossError, match="NaN or infinite"):
+        tr.run()
+    assert (tmp_path / "m.pt").read_bytes() == before
+
+
+def test_nan_in_parameters_stops_and_keeps_the_checkpoint(data, tmp_path):
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=3)
+    tr.run(max_epochs=1)
+    before = (tmp_path / "m.pt").read_bytes()
+    with torch.no_grad():
+        tr.model.transition.A.fill_(float("nan"))
+    with pytest.raises(NonFiniteLossError, match="last good checkpoint"):
+        tr.run()
+    assert (tmp_path / "m.pt").read_bytes() == before
+    assert load_checkpoint(tmp_path / "m.pt")["epoch"] == 1
+
+
+def test_rewards_only_changes_only_the_reward_parameters(data, tmp_path):
+    pre = _trainer(data.without_rewards(), tmp_path / "pre.pt", mode="pretrain", max_epochs=1)
+    assert pre.guide.config.reward_input is False
+    pre.run()
+    with pytest.raises(TrainingError, match="pretrained"):
+        _trainer(data, tmp_path / "r.pt", mode="rewards-only", max_epochs=1)
+    ro = _trainer(data.subset(slice(0, 20)), tmp_path / "r.pt", mode="rewards-only", max_epochs=2, pretrained=tmp_path / "pre.pt")
+    ro.run()
+    a, b = load_checkpoint(tmp_path / "pre.pt"), load_checkpoint(tmp_path / "r.pt")
+    changed = {n for n in a["model_state"] if not torch.equal(a["model_state"][n], b["model_state"][n])}
+    assert changed and all(n.startswith("reward.") or n == "clamp_on" for n in changed), changed
+    assert {n for n in changed if n.startswith("reward.")} == {n for n in a["model_state"] if n.startswith("reward.")}
+    assert all(torch.equal(a["guide_state"][n], b["guide_state"][n]) for n in a["guide_state"])
+
+
+def test_jit_elbo_trains(data, tmp_path):
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=1, elbo="jit")
+    out = tr.run()
+    assert math.isfinite(out["heldout_elbo_per_step"])
