@@ -1,0 +1,242 @@
+"""Posterior exploration with ArviZ: guide draws of the latent path, posterior predictive
+draws of observations and rewards, importance-weighted marginal likelihoods, and plots.
+
+Everything is returned as an ``arviz.InferenceData`` with named dimensions ``chain``, ``draw``,
+``episode``, ``time``, ``latent``, ``signal``, so ArviZ's own ``summary``, ``hdi`` and
+``plot_ppc`` work on it directly.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import arviz as az
+import numpy as np
+import torch
+from pyro import poutine
+from pyro.poutine.util import site_is_subsample
+
+from . import __version__
+from .data import TrajectoryDataset
+from .envs import SIGNAL_NAMES
+from .io import atomic_path
+
+
+def _tensors(data: TrajectoryDataset, episodes):
+    idx = np.arange(data.n_episodes) if episodes is None else np.asarray(episodes)
+    obs = torch.as_tensor(data.observations[idx], dtype=torch.float32)
+    act = torch.as_tensor(data.actions[idx], dtype=torch.long)
+    rew = None if data.rewards is None else torch.as_tensor(data.rewards[idx], dtype=torch.float32)
+    return idx, obs, act, rew
+
+
+def _repeat(x: torch.Tensor | None, k: int) -> torch.Tensor | None:
+    """``[B, ...] -> [k * B, ...]``, draw-major (draw ``j`` of episode ``b`` at row ``j * B + b``)."""
+    return None if x is None else x.repeat((k,) + (1,) * (x.dim() - 1))
+
+
+@torch.no_grad()
+def posterior_inference_data(
+    model,
+    guide,
+    data: TrajectoryDataset,
+    episodes=None,
+    n_draws: int = 100,
+    n_chains: int = 1,
+    seed: int = 0,
+) -> az.InferenceData:
+    """Guide draws ``s [chain, draw, episode, time, latent]`` and posterior predictive draws.
+
+    Groups: ``posterior`` (``latent_path``), ``posterior_predictive`` (``observations`` with a
+    ``signal`` dim, ``rewards``), ``observed_data`` (the same two), ``constant_data`` (true
+    ``positions`` and ``actions``). Chains are independent batches of guide draws.
+    """
+    if n_draws < 1 or n_chains < 1:
+        raise ValueError(f"n_draws and n_chains must be >= 1, got {n_draws} and {n_chains}")
+    idx, obs, act, rew = _tensors(data, episodes)
+    B, T = act.shape
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    k = n_draws * n_chains
+    states = guide.sample_states(_repeat(obs, k), _repeat(act, k), _repeat(rew, k))  # [k B, T, D]
+    D = states.shape[-1]
+    flat = states.reshape(-1, D)
+    o_loc, o_scale = model.observation_params(flat)
+    o_draw = o_loc + o_scale * torch.randn(o_loc.shape, generator=gen)
+    r_loc, r_scale = model.reward_params(flat, _repeat(act, k).reshape(-1))
+    r_draw = r_loc + r_scale * torch.randn(r_loc.shape, generator=gen)
+    shape = (n_chains, n_draws, B, T)
+    coords = {"episode": idx, "time": np.arange(T), "latent": np.arange(D), "signal": list(SIGNAL_NAMES)}
+    dims = {
+        "latent_path": ["episode", "time", "latent"],
+        "observations": ["episode", "time", "signal"],
+        "rewards": ["episode", "time"],
+        "positions": ["episode", "time"],
+        "actions": ["episode", "time"],
+    }
+    observed = {"observations": data.observations[idx]}
+    predictive = {"observations": o_draw.reshape(shape + (3,)).numpy()}
+    if rew is not None:
+        observed["rewards"] = data.rewards[idx]
+        predictive["rewards"] = r_draw.reshape(shape).numpy()
+    idata = az.from_dict(
+        posterior={"latent_path": states.reshape(shape + (D,)).numpy()},
+        posterior_predictive=predictive,
+        observed_data=observed,
+        constant_data={"positions": data.positions[idx], "actions": data.actions[idx]},
+        coords=coords,
+        dims=dims,
+        attrs={"seed": seed, "delip_pyro_version": __version__, "n_draws": n_draws},
+    )
+    return idata
+
+
+def save_inference_data(idata: az.InferenceData, path: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Write ``idata`` as netCDF atomically; refuse to replace an existing file unless asked."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: already exists (pass overwrite=True to replace it)")
+    with atomic_path(path, suffix=".nc") as tmp:
+        idata.to_netcdf(str(tmp))
+    return path
+
+
+def load_inference_data(path: str | os.PathLike) -> az.InferenceData:
+    """Read a netCDF file written by :func:`save_inference_data`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such netCDF file")
+    try:
+        return az.from_netcdf(str(path))
+    except Exception as e:  # xarray/h5netcdf raise many types on foreign files
+        raise ValueError(f"{path}: not a readable InferenceData netCDF file: {e}") from None
+
+
+def position_map(idata: az.InferenceData) -> tuple[np.ndarray, float]:
+    """Affine map from the latent to the true position (least squares over all draws).
+
+    The latent is identified only up to a transformation; this is the monotone (affine) alignment
+    used for plots. Returns ``(coef [D + 1], r2)`` with ``position ~ [s, 1] @ coef``.
+    """
+    s = idata.posterior["latent_path"].mean(("chain", "draw")).values  # [episode, time, latent]
+    x = idata.constant_data["positions"].values
+    X = np.concatenate([s.reshape(-1, s.shape[-1]), np.ones((s.shape[0] * s.shape[1], 1))], axis=1)
+    coef, *_ = np.linalg.lstsq(X, x.reshape(-1), rcond=None)
+    resid = x.reshape(-1) - X @ coef
+    r2 = float(1 - resid.var() / x.var()) if x.var() > 0 else 0.0
+    return coef, r2
+
+
+def aligned_positions(idata: az.InferenceData) -> np.ndarray:
+    """Every posterior draw of the latent path mapped to positions, ``[chain, draw, episode, time]``."""
+    coef, _ = position_map(idata)
+    s = idata.posterior["latent_path"].values
+    return s @ coef[:-1] + coef[-1]
+
+
+@torch.no_grad()
+def log_marginal_likelihood(
+    model, guide, data: TrajectoryDataset, episodes=None, n_particles: int = 64, seed: int = 0
+) -> dict:
+    """Importance-weighted estimate of ``log p(o, r | a)`` per episode, with the guide as proposal.
+
+    Returns per-episode ``elbo`` (the mean log weight) and ``iwae`` (log mean weight, a tighter
+    bound that approaches the marginal likelihood as ``n_particles`` grows), and their gap: how
+    loose the ELBO is for this guide.
+    """
+    if n_particles < 1:
+        raise ValueError(f"n_particles must be >= 1, got {n_particles}")
+    idx, obs, act, rew = _tensors(data, episodes)
+    B = act.shape[0]
+    torch.manual_seed(seed)
+    args = (_repeat(obs, n_particles), _repeat(act, n_particles), _repeat(rew, n_particles))
+    guide_tr = poutine.trace(guide.guide).get_trace(*args)
+    model_tr = poutine.trace(poutine.replay(model.model, trace=guide_tr)).get_trace(*args)
+    log_w = torch.zeros(n_particles * B)
+    for tr, sign in ((model_tr, 1.0), (guide_tr, -1.0)):
+        tr.compute_log_prob()
+        for site in tr.nodes.values():
+            if site["type"] == "sample" and not site_is_subsample(site):
+                log_w += sign * site["log_prob"].reshape(n_particles * B, -1).sum(-1)
+    log_w = log_w.reshape(n_particles, B).double()
+    elbo = log_w.mean(0)
+    iwae = torch.logsumexp(log_w, 0) - math.log(n_particles)
+    return {
+        "episodes": idx.tolist(),
+        "elbo": elbo.numpy(),
+        "iwae": iwae.numpy(),
+        "gap": (iwae - elbo).numpy(),
+        "n_particles": n_particles,
+        "steps": int(act.shape[1]),
+    }
+
+
+# --- plots -----------------------------------------------------------------------------------
+def plot_latent_path(idata: az.InferenceData, episode_index: int = 0, hdi_prob: float = 0.9, ax=None):
+    """The posterior over one episode's path (aligned to positions) with an HDI band, vs the truth."""
+    import matplotlib.pyplot as plt
+
+    ax = ax or plt.subplots(figsize=(9, 3.5))[1]
+    pos = aligned_positions(idata)[:, :, episode_index]  # [chain, draw, time]
+    band = az.hdi(pos, hdi_prob=hdi_prob)  # [time, 2]
+    t = idata.posterior["time"].values
+    ax.fill_between(t, band[:, 0], band[:, 1], alpha=0.3, label=f"{int(hdi_prob * 100)}% HDI (aligned latent)")
+    ax.plot(t, pos.mean(axis=(0, 1)), label="posterior mean")
+    ax.plot(t, idata.constant_data["positions"].values[episode_index], "k--", lw=1, label="true position")
+    _, r2 = position_map(idata)
+    ax.set_xlabel("t")
+    ax.set_ylabel("position")
+    ax.set_title(f"episode {int(idata.posterior['episode'].values[episode_index])}: latent path (affine R² {r2:.2f})")
+    ax.legend(fontsize=8)
+    return ax
+
+
+def plot_predicted_signals(idata: az.InferenceData, episode_index: int = 0, hdi_prob: float = 0.9, axes=None):
+    """Posterior predictive bands of the three signals (and the reward) vs what was observed."""
+    import matplotlib.pyplot as plt
+
+    pp, od = idata.posterior_predictive, idata.observed_data
+    names = list(SIGNAL_NAMES) + (["reward"] if "rewards" in od else [])
+    if axes is None:
+        _, axes = plt.subplots(len(names), 1, figsize=(9, 1.6 * len(names)), sharex=True)
+    t = idata.posterior["time"].values
+    for ax, name in zip(axes, names):
+        if name == "reward":
+            draws = pp["rewards"].values[:, :, episode_index]
+            seen = od["rewards"].values[episode_index]
+        else:
+            draws = pp["observations"].sel(signal=name).values[:, :, episode_index]
+            seen = od["observations"].sel(signal=name).values[episode_index]
+        band = az.hdi(draws, hdi_prob=hdi_prob)
+        ax.fill_between(t, band[:, 0], band[:, 1], alpha=0.3, color="C1")
+        ax.plot(t, draws.mean(axis=(0, 1)), color="C1", lw=1, label="predicted")
+        ax.plot(t, seen, "k.", ms=2, label="observed")
+        ax.set_ylabel(name)
+    axes[0].legend(fontsize=8, ncol=2)
+    axes[-1].set_xlabel("t")
+    return axes
+
+
+def plot_belief(positions: np.ndarray, weights: np.ndarray, true_positions=None, bins: int = 60, ax=None, extent=(-15, 15)):
+    """A particle belief through an episode: ``positions [time, particles]``, ``weights`` alike.
+
+    Drawn as a weighted histogram per step (position on the vertical axis, time on the other).
+    """
+    import matplotlib.pyplot as plt
+
+    positions, weights = np.asarray(positions), np.asarray(weights)
+    if positions.shape != weights.shape or positions.ndim != 2:
+        raise ValueError(f"positions and weights must both be [time, particles], got {positions.shape} and {weights.shape}")
+    ax = ax or plt.subplots(figsize=(9, 3.5))[1]
+    edges = np.linspace(extent[0], extent[1], bins + 1)
+    img = np.stack([np.histogram(p, bins=edges, weights=w)[0] for p, w in zip(positions, weights)], axis=1)
+    img = img / np.maximum(img.sum(axis=0, keepdims=True), 1e-12)
+    ax.imshow(img, origin="lower", aspect="auto", cmap="Greys", extent=(0, len(positions), extent[0], extent[1]))
+    if true_positions is not None:
+        ax.plot(np.arange(len(true_positions)) + 0.5, true_positions, "r-", lw=1, label="true position")
+        ax.legend(fontsize=8)
+    ax.set_xlabel("t")
+    ax.set_ylabel("position")
+    return ax
