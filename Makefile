@@ -27,10 +27,19 @@ test-slow: $(STAMP)
 	$(PY) -m pip install --quiet -e ".[test,bench,ray]"
 	$(PY) -m pytest -q -m slow
 
+# the main job end to end on small settings (a few minutes): data, a model, its diagnostic,
+# planning with it and with the Oracle, and a tiny sweep of the paper's experiment
 demo: $(STAMP)
 	mkdir -p $(DEMO_DIR)
-	$(VENV)/bin/delip collect --episodes 200 --seed $(SEED) --out $(DEMO_DIR)/random.npz --force
+	$(VENV)/bin/delip collect --episodes 1000 --seed $(SEED) --out $(DEMO_DIR)/random.npz --force
 	$(VENV)/bin/delip info $(DEMO_DIR)/random.npz
+	$(VENV)/bin/delip train --data $(DEMO_DIR)/random.npz --seed $(SEED) --out $(DEMO_DIR)/model.pt --force --time-budget-s 60 --no-progress
+	$(VENV)/bin/delip evaluate-model --model $(DEMO_DIR)/model.pt --out $(DEMO_DIR)/model_eval.json --force
+	$(VENV)/bin/delip plan --model $(DEMO_DIR)/model.pt --episodes 3 --seed $(SEED) --out $(DEMO_DIR)/plan_delip.json --force --no-progress
+	$(VENV)/bin/delip plan --oracle --episodes 3 --seed $(SEED) --out $(DEMO_DIR)/plan_oracle.json --force --no-progress
+	rm -rf $(DEMO_DIR)/sweep
+	$(VENV)/bin/delip experiment --preset tiny --seed $(SEED) --out $(DEMO_DIR)/sweep --no-progress
+	@echo "demo done: model diagnostic $(DEMO_DIR)/model_eval.png, sweep figure $(DEMO_DIR)/sweep/return_regret.png"
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -20,7 +20,7 @@ from .data import DatasetError, TrajectoryDataset, collect_random
 from .envs import DoorsConfig
 
 # Modules that add sub-commands of their own (imported when the parser is built).
-COMMAND_MODULES: tuple[str, ...] = ("delip_pyro.evaluation", "delip_pyro.baselines.drqn_cli", "delip_pyro.training", "delip_pyro.diagnostics")
+COMMAND_MODULES: tuple[str, ...] = ("delip_pyro.evaluation", "delip_pyro.baselines.drqn_cli", "delip_pyro.training", "delip_pyro.diagnostics", "delip_pyro.experiments.command")
 
 
 class CommandError(Exception):

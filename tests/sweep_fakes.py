@@ -10,7 +10,7 @@ def needs(cell, config):
 
 
 def build(config, path: Path):
-    path.mkdir(parents=True)
+    path.mkdir(parents=True, exist_ok=True)
     (path / "built").write_text("1")
     log = Path(config["log"])
     with open(log / "builds.txt", "a") as f:

@@ -72,3 +72,4 @@ def test_console_script_and_module_entry_point(tmp_path):
     assert r.returncode == 0, r.stderr
     r = subprocess.run([sys.executable, "-m", "delip_pyro", "info", str(out)], capture_output=True, text=True)
     assert r.returncode == 0 and "3 episodes x 100 steps" in r.stdout
+

@@ -86,7 +86,9 @@ def test_summary_means_and_standard_errors_on_hand_made_results(tmp_path):
     write_summary_csv(rows, tmp_path / "summary.csv")
     with open(tmp_path / "summary.csv") as f:
         table = list(csv.DictReader(f))
-    assert [t["method"] for t in table] == ["delip", "oracle"] and table[1]["train_episodes"] == ""
+    assert [t["method"] for t in table] == ["delip", "full-info", "oracle"] and table[2]["train_episodes"] == ""
+    ceiling = next(r for r in rows if r["method"] == "full-info")
+    assert ceiling["mean_return"] == pytest.approx(90.0) and ceiling["n_seeds"] == 3
 
 
 @pytest.mark.slow

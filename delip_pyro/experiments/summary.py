@@ -25,7 +25,7 @@ SUMMARY_COLUMNS = (
     "stderr_basis",
     "mean_train_seconds",
 )
-REFERENCE_METHODS = ("oracle", "random")
+REFERENCE_METHODS = ("oracle", "random", "full-info")
 
 
 def read_results(path: str | os.PathLike) -> list[dict]:
@@ -91,7 +91,23 @@ def summarise(records: list[dict]) -> list[dict]:
                 "mean_train_seconds": float(np.mean(secs)) if secs else None,
             }
         )
+    rows.extend(_ceiling_rows(latest.values()))
     rows.sort(key=lambda r: (r["variant"], r["method"], -1 if r["train_episodes"] is None else r["train_episodes"]))
+    return rows
+
+
+def _ceiling_rows(records) -> list[dict]:
+    """The full-information return per variant (``return + regret`` of any cell on a seed's
+    evaluation episodes), as a reference row ``full-info`` with zero regret."""
+    per_seed: dict[str, dict[int, float]] = defaultdict(dict)
+    for r in records:
+        per_seed[r["variant"]][r.get("seed", 0)] = r["mean_return"] + r["mean_regret"]
+    rows = []
+    for variant, by_seed in per_seed.items():
+        v = np.array(list(by_seed.values()))
+        rows.append({"variant": variant, "method": "full-info", "train_episodes": None, "n_seeds": v.size,
+                     "mean_return": float(v.mean()), "stderr_return": _stderr(v) if v.size > 1 else float("nan"),
+                     "mean_regret": 0.0, "stderr_regret": 0.0, "stderr_basis": "seeds", "mean_train_seconds": None})
     return rows
 
 
@@ -121,7 +137,7 @@ def plot_summary(rows: list[dict], path: str | os.PathLike, title: str | None = 
     if not variants:
         raise ValueError("nothing to plot: the summary has no rows")
     fig, axes = plt.subplots(2, len(variants), figsize=(5 * len(variants), 7), squeeze=False, sharex="col")
-    colors = {"delip": "C0", "drqn": "C1", "oracle": "C2", "random": "C7"}
+    colors = {"delip": "C0", "drqn": "C1", "oracle": "C2", "random": "C7", "full-info": "k"}
     for j, variant in enumerate(variants):
         vrows = [r for r in rows if r["variant"] == variant]
         sizes = sorted({r["train_episodes"] for r in vrows if r["train_episodes"] is not None})

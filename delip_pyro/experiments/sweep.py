@@ -45,7 +45,7 @@ class Cell:
 
 @dataclass(frozen=True)
 class Dependency:
-    """Something cells share, built once by ``build(config, path, **args)`` into ``path``."""
+    """Something cells share, built once by ``build(config, path, **args)`` into the folder ``path``."""
 
     key: str
     build: str  # "module:function"
@@ -95,9 +95,15 @@ def _execute_cell(cell: Cell, spec: MethodSpec, config, deps: dict[str, str], wo
     return record
 
 
+DONE_MARKER = "DONE"
+
+
 def _build_dependency(dep: Dependency, config, path: str) -> tuple[str, str | None]:
+    """Build into ``path``; only a build that returns marks it done (a crashed one is rebuilt)."""
     try:
+        Path(path).mkdir(parents=True, exist_ok=True)
         resolve(dep.build)(config, Path(path), **dict(dep.args))
+        (Path(path) / DONE_MARKER).write_text("ok\n")
         return dep.key, None
     except Exception as e:
         return dep.key, f"{type(e).__name__}: {e}\n{traceback.format_exc()}"
@@ -205,7 +211,7 @@ def run_sweep(
         all_deps.update({d.key: d for d in deps})
     shared = out / "shared"
     dep_path = {k: shared / k for k in all_deps}
-    missing = [d for k, d in all_deps.items() if not dep_path[k].exists()]
+    missing = [d for k, d in all_deps.items() if not (dep_path[k] / DONE_MARKER).exists()]
 
     executor = _Executor(backend, workers, ray_address)
     dep_errors: dict[str, str] = {}

@@ -1,0 +1,73 @@
+"""``delip experiment`` (and ``scripts/run_experiment.py``): run a sweep from a preset and options."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+from pathlib import Path
+
+from ..config import add_dataclass_arguments
+from .methods import PRESETS, REGISTRY, ExperimentConfig, config_to_dict, preset
+from .sweep import plan_cells, run_sweep
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="starting settings (default: quick)")
+    p.add_argument("--out", required=True, help="the sweep's folder (results.jsonl, summary.csv, figures)")
+    p.add_argument("--seed", type=int, default=None, help="run this one seed (overrides --exp-seeds)")
+    p.add_argument("--resume", action="store_true", help="continue a sweep in --out: finished cells are kept")
+    p.add_argument("--backend", choices=("local", "ray"), default="local", help="local process pool or a Ray cluster")
+    p.add_argument("--ray-address", default=None, help="ray.init(address=...); default: a local Ray instance")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    # every ExperimentConfig field, defaulting to None so that only what is given overrides the preset
+    add_dataclass_arguments(p, ExperimentConfig, prefix="exp", title="sweep settings (override the preset)")
+    for action in p._actions:
+        if action.dest.startswith("exp_"):
+            action.default = None
+            action.help = "(default: from the preset)"
+
+
+def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
+    overrides = {}
+    for f in dataclasses.fields(ExperimentConfig):
+        v = getattr(args, "exp_" + f.name)
+        if v is not None:
+            overrides[f.name] = tuple(v) if isinstance(v, list) else v
+    if args.seed is not None:
+        overrides["seeds"] = (args.seed,)
+    return preset(args.preset, **overrides)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    cells = plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
+    workers = min(config.workers, os.cpu_count() or 1)
+    print(f"sweep: {len(cells)} cells ({args.preset} preset), {workers} workers, backend {args.backend} -> {args.out}")
+    outcome = run_sweep(
+        config, cells, REGISTRY, args.out, resume=args.resume, backend=args.backend, workers=workers,
+        ray_address=args.ray_address, progress=not args.no_progress,
+    )
+    out = Path(args.out)
+    print(f"ran {outcome.ran} cells, kept {outcome.skipped} finished ones, {len(outcome.failed)} failed")
+    for cell_id in outcome.failed:
+        print(f"  failed: {cell_id} (see {out / 'results.jsonl'})")
+    print(f"summary: {out / 'summary.csv'}")
+    if outcome.figure:
+        print(f"figure:  {outcome.figure}")
+    return 1 if outcome.failed else 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("experiment", help="the paper's sweep: return and regret vs training episodes")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``delip experiment ARGV`` with the command line's error handling (one line, exit 2)."""
+    import sys
+
+    from ..cli import main as cli_main
+
+    return cli_main(["experiment", *(sys.argv[1:] if argv is None else argv)])

@@ -1,0 +1,245 @@
+"""The methods of the paper's experiment as sweep cells: DELIP, DRQN, Oracle and random.
+
+Each ``run_*`` function takes ``(cell, config, deps, workdir)`` and returns the evaluation result
+(the ``delip plan`` keys) plus ``train_seconds``. Variants:
+
+- ``full-env``: learn everything from ``n`` random-policy episodes with rewards;
+- ``rewards-only``: reuse the seed's reward-free pretraining (8,000 episodes), learn only the reward;
+- ``changed-reward``: the same pretraining, but the goal moves to ``config.changed_goal_door``.
+
+Seeds: a cell's training data come from ``(seed, n)`` (the same data for every method and for
+both standard variants, so comparisons are paired); evaluation episodes from ``seed`` alone.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..data import collect_random
+from ..envs import DoorsConfig
+from .sweep import VARIANTS, Cell, Dependency, MethodSpec
+
+EVAL_SEED_OFFSET = 10_000
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """The sweep and the budgets of its cells; the defaults are the paper's protocol."""
+
+    variants: tuple[str, ...] = ("full-env", "rewards-only")
+    methods: tuple[str, ...] = ("delip", "drqn", "oracle", "random")
+    train_episodes: tuple[int, ...] = (25, 50, 100, 200, 400, 800, 1600, 3200, 8000)
+    seeds: tuple[int, ...] = (0, 1, 2)
+    eval_episodes: int = 100
+    pretrain_episodes: int = 8000
+    changed_goal_door: int = 1  # changed-reward variant: the goal moves to this door (index)
+    simulations: int = 2000  # POMCP simulations per step (DELIP and Oracle)
+    rollout_depth: int = 30
+    particles: int = 1000
+    delip_max_epochs: int = 10000
+    delip_time_budget_s: float = 900.0  # per training run (a cell, or a seed's pretraining)
+    delip_pretrain_time_budget_s: float = 900.0
+    drqn_max_epochs: int = 10000  # DRQN epochs are mini-batch updates (see DRQNConfig)
+    drqn_pretrain_max_epochs: int = 10000
+    drqn_time_limit_s: float = 900.0
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        bad = [v for v in self.variants if v not in VARIANTS]
+        if bad:
+            raise ValueError(f"unknown variants {bad}; known: {list(VARIANTS)}")
+        bad = [m for m in self.methods if m not in REGISTRY]
+        if bad:
+            raise ValueError(f"unknown methods {bad}; known: {sorted(REGISTRY)}")
+        if not self.train_episodes or min(self.train_episodes) < 2:
+            raise ValueError("train_episodes must list sizes of at least 2 episodes (one is held out)")
+        if not self.seeds:
+            raise ValueError("seeds must list at least one seed")
+        for name in ("eval_episodes", "pretrain_episodes", "simulations", "rollout_depth", "particles", "workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def env_config(self, variant: str) -> DoorsConfig:
+        if variant == "changed-reward":
+            return DoorsConfig(goal_door=self.changed_goal_door)
+        return DoorsConfig()
+
+
+PRESETS: dict[str, dict] = {
+    # the paper's protocol: every size, 3 seeds, 100 evaluation episodes, 2,000 simulations
+    "paper": {"variants": ("full-env", "rewards-only", "changed-reward")},
+    # within 45 minutes on a 2-core machine: few sizes, one seed, short training, cheaper planning
+    "quick": {
+        "variants": ("full-env", "rewards-only"),
+        "train_episodes": (50, 400, 3200),
+        "seeds": (0,),
+        "eval_episodes": 20,
+        "pretrain_episodes": 2000,
+        "simulations": 500,
+        "particles": 500,
+        "delip_max_epochs": 1000,
+        "delip_time_budget_s": 150.0,
+        "delip_pretrain_time_budget_s": 300.0,
+        "drqn_max_epochs": 1500,
+        "drqn_pretrain_max_epochs": 1500,
+        "drqn_time_limit_s": 120.0,
+    },
+    # seconds: for tests and `make demo`
+    "tiny": {
+        "variants": ("full-env", "rewards-only"),
+        "train_episodes": (10, 20),
+        "seeds": (0,),
+        "eval_episodes": 2,
+        "pretrain_episodes": 20,
+        "simulations": 50,
+        "rollout_depth": 10,
+        "particles": 100,
+        "delip_max_epochs": 2,
+        "delip_time_budget_s": 30.0,
+        "delip_pretrain_time_budget_s": 30.0,
+        "drqn_max_epochs": 20,
+        "drqn_pretrain_max_epochs": 20,
+        "drqn_time_limit_s": 30.0,
+        "workers": 1,
+    },
+}
+
+
+def preset(name: str, **overrides) -> ExperimentConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; known: {sorted(PRESETS)}")
+    return ExperimentConfig(**{**PRESETS[name], **overrides})
+
+
+# --- seeds and data ---------------------------------------------------------------------------
+def _seed(*parts: int) -> int:
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
+
+
+def training_data(cell: Cell, config: ExperimentConfig):
+    env = config.env_config(cell.variant)
+    return collect_random(cell.train_episodes, _seed(cell.seed, 1, cell.train_episodes), env)
+
+
+def eval_seed(cell: Cell) -> int:
+    return EVAL_SEED_OFFSET + cell.seed
+
+
+def _evaluate(agent, cell: Cell, config: ExperimentConfig) -> dict:
+    from ..evaluation import evaluate_agent
+
+    result = evaluate_agent(agent, config.eval_episodes, eval_seed(cell), config.env_config(cell.variant), progress=False)
+    result.pop("per_episode", None)
+    return result
+
+
+def _planning_configs(config: ExperimentConfig):
+    from ..filtering import FilterConfig
+    from ..planning import POMCPConfig
+
+    return POMCPConfig(simulations=config.simulations, max_depth=config.rollout_depth), FilterConfig(n_particles=config.particles)
+
+
+# --- dependencies: a seed's reward-free pretraining -------------------------------------------
+def needs_pretraining(cell: Cell, config: ExperimentConfig) -> list[Dependency]:
+    if cell.variant == "full-env":
+        return []
+    build = {"delip": "delip_pyro.experiments.methods:pretrain_delip", "drqn": "delip_pyro.experiments.methods:pretrain_drqn"}
+    return [Dependency(f"{cell.method}-pretrain-s{cell.seed}", build[cell.method], (("seed", cell.seed),))]
+
+
+def _reward_free(seed: int, config: ExperimentConfig):
+    return collect_random(config.pretrain_episodes, _seed(seed, 2), DoorsConfig()).without_rewards()
+
+
+def pretrain_delip(config: ExperimentConfig, path: Path, seed: int) -> None:
+    from ..training import TrainConfig, Trainer
+
+    path.mkdir(parents=True, exist_ok=True)
+    tc = TrainConfig(mode="pretrain", max_epochs=config.delip_max_epochs, time_budget_s=config.delip_pretrain_time_budget_s)
+    Trainer(_reward_free(seed, config), path / "model.pt", seed, config=tc, progress=False, force=True).run()
+
+
+def pretrain_drqn(config: ExperimentConfig, path: Path, seed: int) -> None:
+    from ..baselines.drqn import DRQNConfig
+    from ..baselines.drqn_train import train_stage
+
+    path.mkdir(parents=True, exist_ok=True)
+    dc = DRQNConfig(max_epochs=config.drqn_max_epochs, pretrain_max_epochs=config.drqn_pretrain_max_epochs,
+                    time_limit_s=config.drqn_time_limit_s)
+    train_stage(_reward_free(seed, config), dc, seed, stage="pretrain", out=path / "drqn.pt", progress=False)
+
+
+# --- the methods ------------------------------------------------------------------------------
+def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:
+    from ..agents import DELIPAgent
+    from ..training import TrainConfig, Trainer, load_model
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    data = training_data(cell, config)
+    t0 = time.perf_counter()
+    ckpt = workdir / "model.pt"
+    if cell.variant == "full-env":
+        tc = TrainConfig(mode="full", max_epochs=config.delip_max_epochs, time_budget_s=config.delip_time_budget_s)
+        Trainer(data, ckpt, cell.seed, config=tc, progress=False, force=True).run()
+    else:
+        (pre,) = deps.values()
+        tc = TrainConfig(mode="rewards-only", max_epochs=config.delip_max_epochs, time_budget_s=config.delip_time_budget_s)
+        Trainer(data, ckpt, cell.seed, config=tc, pretrained=pre / "model.pt", progress=False, force=True).run()
+    train_seconds = time.perf_counter() - t0
+    pomcp, filt = _planning_configs(config)
+    agent = DELIPAgent(load_model(ckpt), pomcp, filt, seed=cell.seed)
+    return {**_evaluate(agent, cell, config), "train_seconds": train_seconds}
+
+
+def run_drqn(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:
+    from ..baselines.drqn import DRQNConfig
+    from ..baselines.drqn_agent import DRQNAgent
+    from ..baselines.drqn_train import pretrained_body, train_stage
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    data = training_data(cell, config)
+    dc = DRQNConfig(max_epochs=config.drqn_max_epochs, pretrain_max_epochs=config.drqn_pretrain_max_epochs,
+                    time_limit_s=config.drqn_time_limit_s)
+    body = None
+    if cell.variant != "full-env":
+        (pre,) = deps.values()
+        body = pretrained_body(pre / "drqn.pt", dc)
+    t0 = time.perf_counter()
+    res = train_stage(data, dc, cell.seed, stage="train", out=workdir / "drqn.pt", init_body=body, progress=False)
+    train_seconds = time.perf_counter() - t0
+    agent = DRQNAgent(res.network, prev_action_reward=dc.prev_action_reward)
+    return {**_evaluate(agent, cell, config), "train_seconds": train_seconds}
+
+
+def run_oracle(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:
+    from ..agents import OracleAgent
+
+    pomcp, filt = _planning_configs(config)
+    return {**_evaluate(OracleAgent(config.env_config(cell.variant), pomcp, filt), cell, config), "train_seconds": 0.0}
+
+
+def run_random(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:
+    from ..agents import RandomAgent
+
+    return {**_evaluate(RandomAgent(), cell, config), "train_seconds": 0.0}
+
+
+_M = "delip_pyro.experiments.methods:"
+REGISTRY: dict[str, MethodSpec] = {
+    "delip": MethodSpec(run=_M + "run_delip", needs=_M + "needs_pretraining"),
+    "drqn": MethodSpec(run=_M + "run_drqn", needs=_M + "needs_pretraining"),
+    "oracle": MethodSpec(run=_M + "run_oracle", learns=False),
+    "random": MethodSpec(run=_M + "run_random", learns=False),
+}
+
+
+def config_to_dict(config: ExperimentConfig) -> dict:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()}
+
+
+__all__ = ["ExperimentConfig", "PRESETS", "REGISTRY", "preset", "replace"]

@@ -1,0 +1,47 @@
+"""The paper's experiment end to end on the tiny preset: every method, both standard variants."""
+
+import json
+
+import pytest
+
+from delip_pyro.experiments.command import main
+from delip_pyro.experiments.methods import ExperimentConfig, preset
+from delip_pyro.experiments.summary import read_results
+
+
+def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    args = ["--preset", "tiny", "--out", str(out), "--no-progress", "--exp-eval-episodes", "2"]
+    assert main(args) == 0
+    for name in ("results.jsonl", "summary.csv", "return_regret.png", "sweep.json"):
+        assert (out / name).exists(), name
+    records = read_results(out / "results.jsonl")
+    # 2 variants x (delip, drqn at 2 sizes + oracle + random)
+    assert len(records) == 12 and all(r["status"] == "ok" for r in records), [r.get("error") for r in records]
+    for r in records:
+        assert {"method", "episodes", "seed", "mean_return", "stderr_return", "mean_regret", "seconds_per_step",
+                "simulations_per_step", "config", "version", "variant", "train_episodes", "train_seconds"} <= set(r)
+    ro = [r for r in records if r["variant"] == "rewards-only" and r["method"] in ("delip", "drqn")]
+    assert len(ro) == 4
+    # the seed's reward-free pretraining was built once per method and shared by both sizes
+    assert sorted(p.name for p in (out / "shared").iterdir()) == ["delip-pretrain-s0", "drqn-pretrain-s0"]
+    assert json.loads((out / "sweep.json").read_text())["config"]["train_episodes"] == [10, 20]
+    # resuming recomputes nothing; a new sweep into the same folder is refused
+    before = (out / "results.jsonl").read_text()
+    assert main(args + ["--resume"]) == 0
+    assert (out / "results.jsonl").read_text() == before
+    capsys.readouterr()
+    assert main(args) == 2
+    assert "pass --resume to continue it" in capsys.readouterr().err
+
+
+def test_presets_and_bad_settings():
+    quick = preset("quick")
+    assert quick.seeds == (0,) and max(quick.train_episodes) <= 8000
+    assert ExperimentConfig().simulations == 2000 and ExperimentConfig().eval_episodes == 100
+    with pytest.raises(ValueError, match="unknown methods"):
+        ExperimentConfig(methods=("delip", "ppo"))
+    with pytest.raises(ValueError, match="unknown variants"):
+        ExperimentConfig(variants=("full",))
+    with pytest.raises(ValueError, match="unknown preset"):
+        preset("huge")
