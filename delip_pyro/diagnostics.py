@@ -52,6 +52,12 @@ class Alignment:
     intercept: list
     knots_x: np.ndarray | None = None
     knots_s: np.ndarray | None = None
+    position_coef: list | None = None  # affine fit of position on the latent: x ~ [s, 1] @ coef
+
+    def to_position(self, s: np.ndarray) -> np.ndarray:
+        """The affine estimate of position from latents ``s [..., D] -> [...]``."""
+        coef = np.asarray(self.position_coef)
+        return np.asarray(s, dtype=np.float64) @ coef[:-1] + coef[-1]
 
     def to_latent(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
@@ -86,7 +92,7 @@ def align(states: np.ndarray, positions: np.ndarray, method: str = "affine") -> 
     A = np.stack([x, np.ones_like(x)], axis=1)
     sc, *_ = np.linalg.lstsq(A, s, rcond=None)  # [2, D]
     if method == "affine":
-        return Alignment("affine", r2, sc[0].tolist(), sc[1].tolist())
+        return Alignment("affine", r2, sc[0].tolist(), sc[1].tolist(), position_coef=coef.tolist())
     if method != "isotonic":
         raise ValueError(f"alignment must be 'affine' or 'isotonic', got {method!r}")
     if s.shape[1] != 1:
@@ -105,7 +111,7 @@ def align(states: np.ndarray, positions: np.ndarray, method: str = "affine") -> 
             best = (sse, sign * means, block_s)
     _, kx, ks = best
     order = np.argsort(kx)
-    return Alignment("isotonic", r2, sc[0].tolist(), sc[1].tolist(), knots_x=kx[order], knots_s=ks[order])
+    return Alignment("isotonic", r2, sc[0].tolist(), sc[1].tolist(), knots_x=kx[order], knots_s=ks[order], position_coef=coef.tolist())
 
 
 def count_doors(x: np.ndarray, door_signal: np.ndarray, doors, threshold=0.5, tolerance=1.0, max_width=3.0) -> dict:

@@ -115,18 +115,16 @@ def load_inference_data(path: str | os.PathLike) -> az.InferenceData:
 
 
 def position_map(idata: az.InferenceData) -> tuple[np.ndarray, float]:
-    """Affine map from the latent to the true position (least squares over all draws).
+    """Affine map from the latent to the true position, fitted on the posterior mean path.
 
-    The latent is identified only up to a transformation; this is the monotone (affine) alignment
-    used for plots. Returns ``(coef [D + 1], r2)`` with ``position ~ [s, 1] @ coef``.
+    The latent is identified only up to a transformation; this is the diagnostic's monotone
+    (affine) alignment, used for plots. Returns ``(coef [D + 1], r2)``, ``position ~ [s, 1] @ coef``.
     """
+    from .diagnostics import align
+
     s = idata.posterior["latent_path"].mean(("chain", "draw")).values  # [episode, time, latent]
-    x = idata.constant_data["positions"].values
-    X = np.concatenate([s.reshape(-1, s.shape[-1]), np.ones((s.shape[0] * s.shape[1], 1))], axis=1)
-    coef, *_ = np.linalg.lstsq(X, x.reshape(-1), rcond=None)
-    resid = x.reshape(-1) - X @ coef
-    r2 = float(1 - resid.var() / x.var()) if x.var() > 0 else 0.0
-    return coef, r2
+    al = align(s, idata.constant_data["positions"].values, "affine")
+    return np.asarray(al.position_coef), al.r2
 
 
 def aligned_positions(idata: az.InferenceData) -> np.ndarray:

@@ -91,3 +91,14 @@ def test_train_and_evaluate_model_commands(tmp_path):
 def test_a_wide_blur_near_a_door_is_not_a_door():
     blur = ((X > 11) & (X <= 15)).astype(float)  # "on" over 4 units, centred 1 from the door at 12
     assert count_doors(X, blur, DOORS)["doors_found"] == 0
+
+
+def test_alignment_maps_latents_back_to_positions():
+    from delip_pyro.diagnostics import align
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-15, 15, size=(20, 50))
+    s = (-0.5 * x + 2.0)[..., None] + 0.01 * rng.normal(size=(20, 50, 1))
+    al = align(s, x, "affine")
+    np.testing.assert_allclose(al.to_position(s), x, atol=0.1)
+    assert al.r2 > 0.999
