@@ -137,18 +137,3 @@ def _report(results, status: int) -> int:
                           "best_heldout_td_loss": r.best_heldout_loss}))
     return status
 
-
-def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry point (``scripts/train_drqn.py``), with the same errors as ``delip``."""
-    parser = argparse.ArgumentParser(prog="train_drqn.py", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except (DatasetError, FileExistsError, FileNotFoundError, ValueError) as e:
-        print(f"train_drqn: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("train_drqn: interrupted; --resume continues from the last checkpoint", file=sys.stderr)
-        return 130
