@@ -9,7 +9,6 @@ position). The model's predictions are then read along the true position grid.
 from __future__ import annotations
 
 import argparse
-import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal

@@ -25,11 +25,11 @@ from .io import atomic_path
 
 
 def _tensors(data: TrajectoryDataset, episodes):
+    """The chosen episodes' indices and their ``(observations, actions, rewards)`` tensors."""
+    from .training import data_tensors
+
     idx = np.arange(data.n_episodes) if episodes is None else np.asarray(episodes)
-    obs = torch.as_tensor(data.observations[idx], dtype=torch.float32)
-    act = torch.as_tensor(data.actions[idx], dtype=torch.long)
-    rew = None if data.rewards is None else torch.as_tensor(data.rewards[idx], dtype=torch.float32)
-    return idx, obs, act, rew
+    return (idx, *data_tensors(data.subset(idx)))
 
 
 def _repeat(x: torch.Tensor | None, k: int) -> torch.Tensor | None:

@@ -347,7 +347,6 @@ class Trainer:
         max_epochs = c.max_epochs if max_epochs is None else max_epochs
         _check_finite_data(self.obs, self.act, self.rew)
         n_total, T = self.act.shape
-        steps_per_epoch = len(self.sampler)
         fresh_log = self.epoch == 0
         t_start = time.perf_counter() - self.elapsed_s
         bar = None

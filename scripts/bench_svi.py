@@ -10,7 +10,6 @@ minutes optimising the unrolled graph).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 import warnings
 

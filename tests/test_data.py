@@ -1,9 +1,7 @@
 """Random-policy data: collection, the .npz format and its validation, balanced mini-batches."""
 
 import json
-import os
 import time
-import zipfile
 
 import numpy as np
 import pytest

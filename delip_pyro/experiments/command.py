@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 
 from ..config import add_dataclass_arguments
-from .methods import PRESETS, REGISTRY, ExperimentConfig, config_to_dict, preset
+from .methods import PRESETS, REGISTRY, ExperimentConfig, preset
 from .sweep import plan_cells, run_sweep
 
 

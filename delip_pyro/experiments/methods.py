@@ -14,7 +14,7 @@ both standard variants, so comparisons are paired); evaluation episodes from ``s
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -237,9 +237,3 @@ REGISTRY: dict[str, MethodSpec] = {
     "random": MethodSpec(run=_M + "run_random", learns=False),
 }
 
-
-def config_to_dict(config: ExperimentConfig) -> dict:
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()}
-
-
-__all__ = ["ExperimentConfig", "PRESETS", "REGISTRY", "preset", "replace"]
