@@ -9,6 +9,7 @@ position). The model's predictions are then read along the true position grid.
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -158,6 +159,39 @@ def k_step_accuracy(model, states: torch.Tensor, observations: torch.Tensor, act
     pred = model.observation_params(s)[0] > threshold
     true = observations[:, k:].reshape(-1, 3) > threshold
     return float((pred == true).all(-1).float().mean())
+
+
+def fit_reference_model(model, data: TrajectoryDataset, steps: int = 1500, lr: float = 3e-3, seed: int = 0) -> float:
+    """Make a 1-D ``DelipModel`` a known-good model of the task: prior and linear transition set to the
+    true ones (latent = position), observation and reward nets regressed on the data's true
+    positions, then frozen. For testing guides and posteriors apart from model learning. Returns the
+    final negative log-likelihood per step of the regression."""
+    if model.latent_dim != 1 or model.config.transition != "linear":
+        raise ValueError("fit_reference_model needs a 1-D model with the linear transition")
+    env = data.env_config
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.as_tensor(data.positions.reshape(-1, 1), dtype=torch.float32)
+    o = torch.as_tensor(data.observations.reshape(-1, 3), dtype=torch.float32)
+    a = torch.as_tensor(data.actions.reshape(-1), dtype=torch.long)
+    r = torch.as_tensor(data.rewards.reshape(-1), dtype=torch.float32)
+    with torch.no_grad():
+        model.prior_loc.fill_(env.init_mean)
+        model.prior_log_var.fill_(2 * math.log(env.init_std))
+        model.transition.A.fill_(1.0)
+        model.transition.offset.copy_(torch.tensor([[-env.step_size], [env.step_size], [0.0]]))
+        model.transition.log_var.fill_(2 * math.log(max(env.motion_noise, 1e-2)))
+    opt = torch.optim.Adam(list(model.observation.parameters()) + list(model.reward.parameters()), lr=lr)
+    for _ in range(steps):
+        idx = torch.randint(0, len(x), (512,), generator=gen)
+        ol, os_ = model.observation_params(x[idx])
+        rl, rs = model.reward_params(x[idx], a[idx])
+        nll = -(torch.distributions.Normal(ol, os_).log_prob(o[idx]).sum(-1) + torch.distributions.Normal(rl, rs).log_prob(r[idx])).mean()
+        opt.zero_grad()
+        nll.backward()
+        opt.step()
+    model.requires_grad_(False)
+    model.train(False)
+    return float(nll.detach())
 
 
 @torch.no_grad()

@@ -16,6 +16,7 @@ Both emit one Pyro site per step (``s_1 .. s_T``, each ``[B, D]``), matching the
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -41,6 +42,7 @@ class GuideConfig:
     clamp_guide: bool = True  # the early variance clamp applies to the guide's components too
     init_log_var: float = -3.0
     combiner: Literal["residual", "full"] = "residual"
+    init_start_spread: float = 5.0  # q(s_1)'s initial components sit at -spread..spread (the prior's scale)
 
     def __post_init__(self) -> None:
         if self.combiner not in ("residual", "full"):
@@ -68,8 +70,13 @@ class DelipGuide(nn.Module):
         self.in_action = nn.Linear(N_ACTIONS + 1, H, bias=False)  # a_{t-1} one-hot, or "none" at t=1
         self.in_state = nn.Linear(D, H, bias=False)  # used by the "full" combiner only
         self.out = nn.Linear(H, K + 2 * K * D)
+        # q(s_1 | o, r, a) has its own head: where the episode starts is a wide, multimodal question
+        # (which door was that?), unlike the narrow steps after it
+        self.out_start = nn.Linear(H, K + 2 * K * D)
         with torch.no_grad():
             self.out.bias[K + K * D :] = config.init_log_var
+            self.out_start.bias[K : K + K * D] = torch.linspace(-config.init_start_spread, config.init_start_spread, K).repeat_interleave(D)
+            self.out_start.bias[K + K * D :] = 2 * math.log(max(config.init_start_spread, 1e-3) / K)
         self.model_config = model_config or ModelConfig(latent_dim=latent_dim)  # clamp value, mode, bounds
         self.register_buffer("clamp_on", torch.tensor(0.0))
 
@@ -92,30 +99,39 @@ class DelipGuide(nn.Module):
         prev[:, 1:, :N_ACTIONS] = a1[:, :-1]
         return self.in_summary(summary), self.in_action(prev)
 
-    def _mixture_params(self, hid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``hid [..., H]`` -> ``(delta [..., K, D], scales [..., K, D], logits [..., K])``."""
+    def _mixture_params(self, hid: torch.Tensor, start: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``hid [..., H]`` -> ``(delta [..., K, D], scales [..., K, D], logits [..., K])``; ``start``:
+        the head of ``q(s_1)``."""
         K, D = self.config.n_components, self.latent_dim
-        out = self.out(hid)
+        out = (self.out_start if start else self.out)(hid)
         lead = out.shape[:-1]
         delta = out[..., K : K + K * D].reshape(lead + (K, D))
         scales = clamped_scale(out[..., K + K * D :].reshape(lead + (K, D)), self.clamp_on, self.model_config)
         return delta, scales, out[..., :K]
 
-    def step_distribution(self, pre_t: torch.Tensor, s_prev: torch.Tensor) -> MixtureOfDiagNormals:
-        """``q(s_t | ...)`` from the step's pre-activation ``[B, H]`` and ``s_{t-1} [B, D]``."""
+    def step_distribution(self, pre_t: torch.Tensor, s_prev: torch.Tensor, start: bool = False) -> MixtureOfDiagNormals:
+        """``q(s_t | ...)`` from the step's pre-activation ``[B, H]`` and ``s_{t-1} [B, D]`` (``s_0`` and
+        ``start=True`` at ``t = 1``)."""
         if self.config.combiner == "full":
             pre_t = pre_t + self.in_state(s_prev)
-        delta, scales, logits = self._mixture_params(torch.tanh(pre_t))
+        delta, scales, logits = self._mixture_params(torch.tanh(pre_t), start=start)
         return MixtureOfDiagNormals(s_prev.unsqueeze(-2) + delta, scales, logits)
 
     def _residual_trajectory(self, pre: torch.Tensor, sample: bool = True):
         """Residual combiner, all steps at once: states ``[B, T, D]``, ``log q`` per step ``[B, T]``
         and the increment mixtures (``batch [B, T]``)."""
-        delta, scales, logits = self._mixture_params(torch.tanh(pre))
-        inc = MixtureOfDiagNormals(delta, scales, logits)
+        inc = self._increments(pre)
         eps = inc.rsample() if sample else inc.mean
         states = self.s0 + torch.cumsum(eps, dim=1)
         return states, inc.log_prob(eps), inc
+
+    def _increments(self, pre: torch.Tensor) -> MixtureOfDiagNormals:
+        """Residual combiner: the mixtures of ``s_t - s_{t-1}`` for all steps (batch ``[B, T]``), the
+        first from the start head."""
+        hid = torch.tanh(pre)
+        first = self._mixture_params(hid[:, :1], start=True)
+        rest = self._mixture_params(hid[:, 1:])
+        return MixtureOfDiagNormals(*(torch.cat([a, b], dim=1) for a, b in zip(first, rest)))
 
     def guide(
         self,
@@ -146,9 +162,20 @@ class DelipGuide(nn.Module):
             else:
                 for t in pyro.markov(range(T)):
                     with poutine.scale(scale=annealing):
-                        s = pyro.sample(f"s_{t + 1}", self.step_distribution(pre[:, t], s))
+                        s = pyro.sample(f"s_{t + 1}", self.step_distribution(pre[:, t], s, start=t == 0))
                     states.append(s)
         return torch.stack(states, dim=1)
+
+    def log_prob(self, states: torch.Tensor, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None = None) -> torch.Tensor:
+        """``log q(s_{1:T} | o, r, a)`` of given states ``[B, T, D]``: ``[B]``, differentiable in the
+        guide's parameters (the sleep phase maximises it on trajectories simulated by the model)."""
+        summary, act = self.features(observations, actions, rewards if self.config.reward_input else None)
+        pre = summary + act
+        B, T, _ = states.shape
+        prev = torch.cat([self.s0.expand(B, 1, -1), states[:, :-1]], dim=1)
+        if self.config.combiner == "residual":
+            return self._increments(pre).log_prob(states - prev).sum(-1)
+        return sum(self.step_distribution(pre[:, t], prev[:, t], start=t == 0).log_prob(states[:, t]) for t in range(T))
 
     @torch.no_grad()
     def sample_states(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None = None, mean: bool = False) -> torch.Tensor:
@@ -162,7 +189,7 @@ class DelipGuide(nn.Module):
         s = self.s0.expand(B, -1)
         states = []
         for t in range(T):
-            d = self.step_distribution(pre[:, t], s)
+            d = self.step_distribution(pre[:, t], s, start=t == 0)
             s = d.mean if mean else d.sample()
             states.append(s)
         return torch.stack(states, dim=1)

@@ -168,6 +168,29 @@ class DelipModel(nn.Module):
         out = self.reward(torch.cat([s, F.one_hot(a, N_ACTIONS).to(s.dtype)], dim=-1))
         return out[..., 0], self.scale_from_log_var(out[..., 1], "reward")
 
+    @torch.no_grad()
+    def simulate(self, actions: torch.Tensor, with_rewards: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Trajectories drawn from the model for given action sequences ``actions [B, T]`` (long):
+        ``(states [B, T, D], observations [B, T, 3], rewards [B, T] or None)``. Used by the
+        guide's sleep phase, where the true states of simulated episodes are known."""
+        B, T = actions.shape
+        loc, scale = self.prior_params()
+        s = loc + scale * torch.randn(B, self.latent_dim, dtype=loc.dtype, device=loc.device)
+        states = [s]
+        for t in range(1, T):
+            loc, scale = self.transition_params(s, actions[:, t - 1])
+            s = loc + scale * torch.randn_like(loc)
+            states.append(s)
+        S = torch.stack(states, dim=1)
+        flat = S.reshape(B * T, -1)
+        o_loc, o_scale = self.observation_params(flat)
+        obs = (o_loc + o_scale * torch.randn_like(o_loc)).reshape(B, T, OBS_DIM)
+        rew = None
+        if with_rewards:
+            r_loc, r_scale = self.reward_params(flat, actions.reshape(-1))
+            rew = (r_loc + r_scale * torch.randn_like(r_loc)).reshape(B, T)
+        return S, obs, rew
+
     # ---- Pyro view ---------------------------------------------------------------------------
     def model(
         self,

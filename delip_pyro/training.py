@@ -50,7 +50,8 @@ class TrainConfig:
 
     mode: Literal["full", "pretrain", "rewards-only"] = "full"
     max_epochs: int = 10000
-    time_budget_s: float = 0.0  # wall-clock budget in seconds; 0: none
+    max_steps: int = 0  # stop at the first epoch end with at least this many SVI steps; 0: none
+    time_budget_s: float = 0.0  # wall-clock budget in seconds (a safety net: it makes results load-dependent); 0: none
     batch_size: int = 100
     n_bins: int = 5  # balanced mini-batches over return bins (the paper's sampler)
     lr: float = 3e-3
@@ -68,6 +69,12 @@ class TrainConfig:
     min_improvement: float = 1e-4  # nats per step, for patience
     checkpoint_every: int = 10
     elbo: Literal["trace", "jit"] = "trace"
+    # how the guide learns: "elbo" = the ELBO's own guide gradient (the paper's); "sleep" = the sleep
+    # phase of wake-sleep (maximise log q of trajectories the current model simulates for the batch's
+    # actions; the model still learns by Trace_ELBO); "both" = their sum. Measured (README): with the
+    # true model fixed, "sleep" infers position far better; in joint training it did not help.
+    guide_objective: Literal["elbo", "sleep", "both"] = "elbo"
+    sleep_weight: float = 1.0  # weight of the sleep term for "both" (for "sleep" only its sign matters)
     num_threads: int = 1
     device: str = "cpu"
     pyro_validation: bool = False
@@ -77,10 +84,16 @@ class TrainConfig:
             raise ValueError(f"mode must be full, pretrain or rewards-only, got {self.mode!r}")
         if self.elbo not in ("trace", "jit"):
             raise ValueError(f"elbo must be 'trace' or 'jit', got {self.elbo!r}")
+        if self.guide_objective not in ("sleep", "elbo", "both"):
+            raise ValueError(f"guide_objective must be 'sleep', 'elbo' or 'both', got {self.guide_objective!r}")
+        if self.guide_objective != "elbo" and self.elbo == "jit":
+            raise ValueError("guide_objective 'sleep' or 'both' needs elbo 'trace' (JitTrace_ELBO cannot host the sleep term)")
+        if not self.sleep_weight > 0:
+            raise ValueError(f"sleep_weight must be > 0, got {self.sleep_weight}")
         for name in ("max_epochs", "batch_size", "n_bins", "checkpoint_every", "num_threads", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("clamp_epochs", "annealing_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+        for name in ("max_steps", "clamp_epochs", "annealing_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.lr > 0:
@@ -254,7 +267,13 @@ class Trainer:
         pyro.clear_param_store()
         if resumed is not None:
             self._restore(resumed)
-        self.svi = SVI(self._model_fn, self._guide_fn, self.optim, JitTrace_ELBO() if config.elbo == "jit" else Trace_ELBO())
+        self.wake_sleep = config.guide_objective != "elbo" and config.mode != "rewards-only"
+        if self.wake_sleep:
+            self._elbo = Trace_ELBO()
+            guide_fn = self._guide_fn if config.guide_objective == "both" else self._guide_fn_no_grad
+            self.svi = SVI(self._model_fn, guide_fn, self.optim, loss=self._elbo.differentiable_loss, loss_and_grads=self._wake_sleep_loss_and_grads)
+        else:
+            self.svi = SVI(self._model_fn, self._guide_fn, self.optim, JitTrace_ELBO() if config.elbo == "jit" else Trace_ELBO())
 
     # ---- pieces -----------------------------------------------------------------------------
     def _make_optim(self):
@@ -270,6 +289,26 @@ class Trainer:
 
     def _guide_fn(self, obs, act, index, annealing, rew=None, *, n_total):
         return self.guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing, register=self.config.mode != "rewards-only")
+
+    def _guide_fn_no_grad(self, *args, **kwargs):
+        # the sleep objective trains the guide; the ELBO then only needs the states it draws
+        with torch.no_grad():
+            return self._guide_fn(*args, **kwargs)
+
+    def sleep_loss(self, act: torch.Tensor, n_total: int) -> torch.Tensor:
+        """``-log q(s | o, r, a)`` summed over trajectories the model simulates for the actions
+        ``act [B, T]``, scaled like the ELBO's plate (``n_total / B``); gradients reach the guide only."""
+        states, obs, rew = self.model.simulate(act, with_rewards=self.use_rewards and self.guide.config.reward_input)
+        return -(n_total / act.shape[0]) * self.guide.log_prob(states, obs, act, rew).sum()
+
+    def _wake_sleep_loss_and_grads(self, model, guide, obs, act, index, annealing, rew=None, *, n_total):
+        """Backpropagate the ELBO (the model's objective) and the guide's sleep term; return the
+        ELBO's loss, which is what the log reports."""
+        elbo_loss = self._elbo.differentiable_loss(model, guide, obs, act, index, annealing, rew, n_total=n_total)
+        sleep = self.sleep_loss(act, n_total)
+        weight = self.config.sleep_weight if self.config.guide_objective == "both" else 1.0
+        (elbo_loss + weight * sleep).backward()
+        return elbo_loss.detach()
 
     def _step_context(self):
         if self.config.elbo != "jit":
@@ -407,7 +446,9 @@ class Trainer:
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(train=f"{train_elbo:.3f}", heldout=f"{held:.3f}", s_step=f"{row['seconds_per_step']:.3f}")
-                if c.patience and self.stale_epochs >= c.patience:
+                if c.max_steps and self.step >= c.max_steps:
+                    self.stop_reason = f"max_steps ({c.max_steps}) reached"
+                elif c.patience and self.stale_epochs >= c.patience:
                     self.stop_reason = f"converged: held-out ELBO did not improve for {c.patience} epochs"
                 elif c.time_budget_s and self.elapsed_s >= c.time_budget_s:
                     self.stop_reason = f"time budget of {c.time_budget_s:.0f} s reached"
@@ -430,6 +471,25 @@ class Trainer:
             "seconds_per_step": self.elapsed_s / max(1, self.step),
             "checkpoint": str(self.out),
         }
+
+
+def fit_guide(
+    model: DelipModel, guide: DelipGuide, actions: torch.Tensor, steps: int, batch_size: int = 100, lr: float = 3e-3, with_rewards: bool = True
+) -> list[float]:
+    """Train only the guide against a fixed model by the sleep objective: each step simulates
+    ``batch_size`` episodes for action sequences drawn from ``actions [N, T]`` and maximises
+    ``log q`` of their states. Returns the loss per step (nats per time step)."""
+    opt = torch.optim.Adam(guide.parameters(), lr=lr)
+    losses = []
+    for _ in range(steps):
+        act = actions[torch.randint(0, len(actions), (batch_size,))]
+        states, obs, rew = model.simulate(act, with_rewards=with_rewards and guide.config.reward_input)
+        loss = -guide.log_prob(states, obs, act, rew).mean() / act.shape[1]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    return losses
 
 
 # ---- loading ------------------------------------------------------------------------------------

@@ -7,13 +7,13 @@ positions on fresh episodes. It separates "the guide cannot infer" from "the mod
 when a full training run fails to find the doors.
 
     python scripts/probe_guide.py --seed 0 --steps 1200 --combiner residual
+    python scripts/probe_guide.py --seed 0 --steps 3000 --batch 100 --elbo-weight 0 --sleep-weight 1   # sleep phase only
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 
 import numpy as np
@@ -23,38 +23,13 @@ from pyro.infer import Trace_ELBO
 
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
+from delip_pyro.diagnostics import fit_reference_model
+from delip_pyro.filtering import FilterConfig, ParticleFilter
 from delip_pyro.guide import GuideConfig
 from delip_pyro.model import ModelConfig
 from delip_pyro.posterior import posterior_inference_data
+from delip_pyro.simulator import OracleSimulator
 from delip_pyro.training import build
-
-
-def fit_true_model(model, data, steps: int = 1500, lr: float = 3e-3) -> float:
-    """Set a 1-D model to the true dynamics and regress its observation and reward nets on positions."""
-    x = torch.as_tensor(data.positions.reshape(-1, 1))
-    o = torch.as_tensor(data.observations.reshape(-1, 3))
-    a = torch.as_tensor(data.actions.reshape(-1))
-    r = torch.as_tensor(data.rewards.reshape(-1))
-    env = data.env_config
-    with torch.no_grad():
-        model.prior_loc.fill_(env.init_mean)
-        model.prior_log_var.fill_(2 * math.log(env.init_std))
-        model.transition.A.fill_(1.0)
-        model.transition.offset.copy_(torch.tensor([[-env.step_size], [env.step_size], [0.0]]))
-        model.transition.log_var.fill_(2 * math.log(max(env.motion_noise, 1e-2)))
-    opt = torch.optim.Adam(list(model.observation.parameters()) + list(model.reward.parameters()), lr=lr)
-    for _ in range(steps):
-        idx = torch.randint(0, len(x), (512,))
-        ol, os_ = model.observation_params(x[idx])
-        rl, rs = model.reward_params(x[idx], a[idx])
-        nll = -(torch.distributions.Normal(ol, os_).log_prob(o[idx]).sum(-1)
-                + torch.distributions.Normal(rl, rs).log_prob(r[idx])).mean()
-        opt.zero_grad()
-        nll.backward()
-        opt.step()
-    model.requires_grad_(False)
-    model.train(False)
-    return float(nll)
 
 
 def main(argv=None) -> int:
@@ -65,6 +40,9 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=50)
     p.add_argument("--lr", type=float, default=3e-3)
     p.add_argument("--combiner", choices=("residual", "full"), default="residual")
+    p.add_argument("--elbo-weight", type=float, default=1.0, help="weight of the ELBO (wake) term for the guide")
+    p.add_argument("--sleep-weight", type=float, default=0.0, help="weight of the sleep term: -log q of trajectories simulated by the model")
+    p.add_argument("--rnn-hidden", type=int, default=GuideConfig.rnn_hidden)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="also write the figures as JSON here")
     args = p.parse_args(argv)
@@ -72,16 +50,21 @@ def main(argv=None) -> int:
     torch.manual_seed(args.seed)
     pyro.set_rng_seed(args.seed)
     t0 = time.perf_counter()
-    model, guide = build(ModelConfig(latent_dim=1), GuideConfig(combiner=args.combiner))
+    model, guide = build(ModelConfig(latent_dim=1), GuideConfig(combiner=args.combiner, rnn_hidden=args.rnn_hidden))
     data = collect_random(args.episodes, seed=args.seed)
-    nll = fit_true_model(model, data)
+    nll = fit_reference_model(model, data, seed=args.seed)
     obs, act, rew = (torch.as_tensor(v) for v in (data.observations, data.actions, data.rewards))
     opt = torch.optim.Adam(guide.parameters(), lr=args.lr)
     elbo = Trace_ELBO()
     steps_total = args.batch * data.n_steps
     for i in range(args.steps):
         idx = torch.randint(0, data.n_episodes, (args.batch,))
-        loss = elbo.differentiable_loss(model.model, guide.guide, obs[idx], act[idx], rew[idx]) / steps_total
+        loss = torch.zeros(())
+        if args.elbo_weight:
+            loss = loss + args.elbo_weight * elbo.differentiable_loss(model.model, guide.guide, obs[idx], act[idx], rew[idx]) / steps_total
+        if args.sleep_weight:
+            s_sim, o_sim, r_sim = model.simulate(act[idx])
+            loss = loss - args.sleep_weight * guide.log_prob(s_sim, o_sim, act[idx], r_sim).sum() / steps_total
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -90,10 +73,21 @@ def main(argv=None) -> int:
     held = collect_random(20, seed=args.seed + 1000)
     s = posterior_inference_data(model, guide, held, n_draws=50, seed=args.seed).posterior["latent_path"].values[..., 0]
     err = np.abs(s.mean(axis=(0, 1)) - held.positions)
+    # the reference: the exact-model particle filter's belief at the last step (filtering = smoothing there)
+    rng = np.random.default_rng(args.seed)
+    pf_err = []
+    for i in range(held.n_episodes):
+        pf = ParticleFilter(OracleSimulator(held.env_config), FilterConfig(n_particles=2000))
+        pf.reset(held.observations[i, 0], rng)
+        for t in range(held.n_steps - 1):
+            pf.update(int(held.actions[i, t]), held.observations[i, t + 1], float(held.rewards[i, t]), rng)
+        pf_err.append(float(np.sum(pf.weights * np.abs(pf.particles - held.positions[i, -1]))))
     result = {
         "seed": args.seed, "version": __version__, "config": vars(args), "model_fit_nll": nll,
         "abs_error_first_10_steps": float(err[:, :10].mean()), "abs_error_last_50_steps": float(err[:, 50:].mean()),
-        "posterior_sd_last_50_steps": float(s.std(axis=(0, 1))[:, 50:].mean()), "seconds": time.perf_counter() - t0,
+        "posterior_sd_last_50_steps": float(s.std(axis=(0, 1))[:, 50:].mean()),
+        "expected_abs_error_last_step": float(np.abs(s[..., -1] - held.positions[:, -1]).mean()),
+        "filter_expected_abs_error_last_step": float(np.mean(pf_err)), "seconds": time.perf_counter() - t0,
     }
     print(json.dumps(result, indent=2))
     if args.out:

@@ -128,3 +128,29 @@ def test_clamp_can_leave_the_transition_free():
     assert torch.allclose(model.transition_params(s, a)[1], torch.full((3, 1), math.exp(-3.0)))
     assert torch.allclose(model.observation_params(s)[1], torch.full((3, 3), math.exp(-1.5)))
     assert guide.clamp_on.item() == 0.0
+
+
+@pytest.mark.parametrize("combiner", ["residual", "full"])
+def test_guide_log_prob_equals_the_traced_log_q(batch, combiner):
+    obs, act, rew = batch
+    _, guide = build(ModelConfig(latent_dim=2), GuideConfig(combiner=combiner))
+    tr = poutine.trace(guide.guide).get_trace(obs, act, rew)
+    tr.compute_log_prob()
+    traced = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(12))
+    states = torch.stack([tr.nodes[f"s_{t + 1}"]["value"] for t in range(12)], dim=1).detach()
+    assert torch.allclose(guide.log_prob(states, obs, act, rew), traced, atol=1e-4)
+
+
+def test_simulate_follows_the_transition_and_the_actions():
+    model, _ = build(ModelConfig(latent_dim=1), GuideConfig())
+    with torch.no_grad():
+        model.transition.A.fill_(1.0)
+        model.transition.offset.copy_(torch.tensor([[-1.0], [1.0], [0.0]]))
+        model.transition.log_var.fill_(-12.0)  # below the bound: scale exp(-4.5)
+    act = torch.tensor([[1] * 9 + [0], [0] * 5 + [2] * 5])
+    s, o, r = model.simulate(act)
+    assert s.shape == (2, 10, 1) and o.shape == (2, 10, 3) and r.shape == (2, 10)
+    steps = torch.diff(s[..., 0], dim=1)
+    expected = torch.tensor([[1.0] * 9, [-1.0] * 5 + [0.0] * 4])
+    assert torch.allclose(steps, expected, atol=0.1)
+    assert model.simulate(act, with_rewards=False)[2] is None

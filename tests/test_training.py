@@ -34,7 +34,7 @@ def _trainer(data, path, **kw):
 
 
 def test_elbo_improves_on_a_small_dataset(data, tmp_path):
-    tr = _trainer(data, tmp_path / "m.pt", lr=3e-3, max_epochs=15)
+    tr = _trainer(data, tmp_path / "m.pt", lr=3e-3, max_epochs=15, guide_objective="elbo")
     before = evaluate_elbo(tr.model, tr.guide, tr.train_data, seed=0)
     tr.run()
     after = evaluate_elbo(tr.model, tr.guide, tr.train_data, seed=0)
@@ -115,6 +115,39 @@ def test_rewards_only_changes_only_the_reward_parameters(data, tmp_path):
 
 
 def test_jit_elbo_trains(data, tmp_path):
-    tr = _trainer(data, tmp_path / "m.pt", max_epochs=1, elbo="jit")
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=1, elbo="jit", guide_objective="elbo")
     out = tr.run()
     assert math.isfinite(out["heldout_elbo_per_step"])
+
+
+def test_wake_sleep_trains_the_model_by_the_elbo_and_the_guide_by_the_sleep_term(data, tmp_path):
+    tr = _trainer(data, tmp_path / "m.pt", guide_objective="sleep", max_epochs=1)
+    obs, act, rew = tr.obs[:10], tr.act[:10], tr.rew[:10]
+    n = tr.act.shape[0]
+    sleep_before = float(tr.sleep_loss(act, n))
+    tr.run(max_epochs=12)
+    torch.manual_seed(0)
+    sleep_after = float(tr.sleep_loss(act, n))
+    assert sleep_after < sleep_before - 1.0, (sleep_before, sleep_after)
+    # in "sleep" mode the ELBO's guide gradient is not used: a first step (no Adam momentum yet)
+    # with the sleep term removed moves no guide weight, and does move the model
+    tr = _trainer(data, tmp_path / "fresh.pt", guide_objective="sleep", max_epochs=1)
+    tr.sleep_loss = lambda act, n_total: torch.zeros(())
+    g0 = [p.detach().clone() for p in tr.guide.parameters()]
+    m0 = [p.detach().clone() for p in tr.model.parameters()]
+    tr.svi.step(obs, act, torch.arange(10), torch.tensor(1.0), rew, n_total=n)
+    assert all(torch.equal(a, p) for a, p in zip(g0, tr.guide.parameters()))
+    assert any(not torch.equal(a, p) for a, p in zip(m0, tr.model.parameters()))
+
+
+def test_guide_objective_is_validated():
+    with pytest.raises(ValueError, match="guide_objective"):
+        TrainConfig(guide_objective="dream")
+    with pytest.raises(ValueError, match="needs elbo 'trace'"):
+        TrainConfig(guide_objective="sleep", elbo="jit")
+
+
+def test_max_steps_stops_at_the_first_epoch_end_past_it(data, tmp_path):
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=50, max_steps=9)  # 45 training episodes, batch 10: 5 steps per epoch
+    out = tr.run()
+    assert out["steps"] == 10 and out["epochs"] == 2 and "max_steps" in out["stop_reason"]

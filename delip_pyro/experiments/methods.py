@@ -41,6 +41,8 @@ class ExperimentConfig:
     rollout_depth: int = 30
     particles: int = 1000
     delip_max_epochs: int = 10000
+    delip_max_steps: int = 0  # SVI steps per training run (0: none); unlike the time budgets, load-independent
+    delip_pretrain_max_steps: int = 0
     delip_time_budget_s: float = 900.0  # per training run (a cell, or a seed's pretraining)
     delip_pretrain_time_budget_s: float = 900.0
     drqn_max_epochs: int = 10000  # DRQN epochs are mini-batch updates (see DRQNConfig)
@@ -82,11 +84,13 @@ PRESETS: dict[str, dict] = {
         "simulations": 500,
         "particles": 500,
         "delip_max_epochs": 1000,
-        "delip_time_budget_s": 150.0,
-        "delip_pretrain_time_budget_s": 300.0,
+        "delip_max_steps": 1000,
+        "delip_pretrain_max_steps": 2000,
+        "delip_time_budget_s": 600.0,  # safety nets only: the step limits end training first
+        "delip_pretrain_time_budget_s": 900.0,
         "drqn_max_epochs": 1500,
         "drqn_pretrain_max_epochs": 1500,
-        "drqn_time_limit_s": 120.0,
+        "drqn_time_limit_s": 600.0,
     },
     # seconds: for tests and `make demo`
     "tiny": {
@@ -160,7 +164,8 @@ def pretrain_delip(config: ExperimentConfig, path: Path, seed: int) -> None:
     from ..training import TrainConfig, Trainer
 
     path.mkdir(parents=True, exist_ok=True)
-    tc = TrainConfig(mode="pretrain", max_epochs=config.delip_max_epochs, time_budget_s=config.delip_pretrain_time_budget_s)
+    tc = TrainConfig(mode="pretrain", max_epochs=config.delip_max_epochs, max_steps=config.delip_pretrain_max_steps,
+                     time_budget_s=config.delip_pretrain_time_budget_s)
     Trainer(_reward_free(seed, config), path / "model.pt", seed, config=tc, progress=False, force=True).run()
 
 
@@ -184,11 +189,13 @@ def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -
     t0 = time.perf_counter()
     ckpt = workdir / "model.pt"
     if cell.variant == "full-env":
-        tc = TrainConfig(mode="full", max_epochs=config.delip_max_epochs, time_budget_s=config.delip_time_budget_s)
+        tc = TrainConfig(mode="full", max_epochs=config.delip_max_epochs, max_steps=config.delip_max_steps,
+                         time_budget_s=config.delip_time_budget_s)
         Trainer(data, ckpt, cell.seed, config=tc, progress=False, force=True).run()
     else:
         (pre,) = deps.values()
-        tc = TrainConfig(mode="rewards-only", max_epochs=config.delip_max_epochs, time_budget_s=config.delip_time_budget_s)
+        tc = TrainConfig(mode="rewards-only", max_epochs=config.delip_max_epochs, max_steps=config.delip_max_steps,
+                         time_budget_s=config.delip_time_budget_s)
         Trainer(data, ckpt, cell.seed, config=tc, pretrained=pre / "model.pt", progress=False, force=True).run()
     train_seconds = time.perf_counter() - t0
     pomcp, filt = _planning_configs(config)
