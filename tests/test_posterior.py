@@ -106,3 +106,45 @@ def test_plots_draw(setup):
     assert ax.images[0].get_array().shape == (60, 20)
     with pytest.raises(ValueError, match="must both be"):
         plot_belief(pos, np.ones(3))
+
+
+def _episodes_from(x0, actions, env, seed):
+    """Run the true task from given starts ``x0 [n]`` with given ``actions [n, T]``."""
+    from delip_pyro.data import TrajectoryDataset
+    from delip_pyro.envs import DoorsPOMDP
+
+    pomdp, rng = DoorsPOMDP(env), np.random.default_rng(seed)
+    n, T = actions.shape
+    obs, pos, rew = np.empty((n, T, 3), np.float32), np.empty((n, T), np.float32), np.empty((n, T), np.float32)
+    x = np.asarray(x0, dtype=np.float64)
+    o = pomdp.observe(x, rng)
+    for t in range(T):
+        obs[:, t], pos[:, t] = o, x
+        x, o, rew[:, t] = pomdp.step(x, actions[:, t], rng)
+    return TrajectoryDataset(obs, actions.astype(np.int64), rew, pos, {"env": env.to_dict(), "seed": seed, "policy": "given"})
+
+
+def test_the_posterior_concentrates_on_the_true_position_on_an_easy_trajectory():
+    """A known-good model (true dynamics, nets regressed on positions) and a guide trained against it
+    by the sleep phase; robots that start in front of the goal door see it at once, so the posterior
+    must sit on the true (aligned) path with a spread far below the prior's 2.5."""
+    from delip_pyro.diagnostics import fit_reference_model
+    from delip_pyro.envs import DoorsConfig
+    from delip_pyro.posterior import aligned_positions
+    from delip_pyro.training import data_tensors, fit_guide
+
+    torch.manual_seed(0)
+    env = DoorsConfig(init_mean=6.0, init_std=2.5)
+    data = collect_random(300, seed=0, config=env, n_steps=20)
+    model, guide = build(ModelConfig(latent_dim=1, hidden_dim=32), GuideConfig())
+    fit_reference_model(model, data, steps=800)
+    losses = fit_guide(model, guide, data_tensors(data)[1], steps=2000)
+    assert np.mean(losses[-100:]) < np.mean(losses[:10]) - 1.0
+    easy = _episodes_from([6.0, 6.0], np.random.default_rng(1).integers(0, 3, size=(2, 20)), env, seed=1)
+    idata = posterior_inference_data(model, guide, easy, n_draws=200, seed=0)
+    s = idata.posterior["latent_path"].values[..., 0]  # [chain, draw, episode, time]
+    truth = easy.positions
+    assert np.abs(s.mean((0, 1)) - truth).mean(axis=1).max() < 1.0
+    assert s.std((0, 1)).max() < 1.0  # every step of both paths, against the prior's 2.5
+    aligned = aligned_positions(idata)  # the same through the diagnostic's affine alignment
+    assert np.abs(aligned.mean((0, 1)) - truth).mean() < 1.0
