@@ -392,7 +392,10 @@ class Trainer:
         if self.progress:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=max_epochs, initial=self.epoch, unit="epoch", dynamic_ncols=True)
+            total = max_epochs
+            if c.max_steps:  # the step limit may end the run first: size the bar (and its ETA) by it
+                total = min(total, self.epoch + max(0, math.ceil((c.max_steps - self.step) / max(1, len(self.sampler)))))
+            bar = tqdm(total=total, initial=self.epoch, unit="epoch", dynamic_ncols=True)
         self.stop_reason = None
         # this run's modules own the parameter names (the optimizer keeps its state per tensor)
         pyro.clear_param_store()
