@@ -89,6 +89,11 @@ def test_summary_means_and_standard_errors_on_hand_made_results(tmp_path):
     assert [t["method"] for t in table] == ["delip", "full-info", "oracle"] and table[2]["train_episodes"] == ""
     ceiling = next(r for r in rows if r["method"] == "full-info")
     assert ceiling["mean_return"] == pytest.approx(90.0) and ceiling["n_seeds"] == 3
+    # one seed: the ceiling's standard error is over that seed's episodes (return + regret of each)
+    one = [{"cell_id": "c0", "variant": "full-env", "method": "oracle", "seed": 0, "mean_return": 2.0, "mean_regret": 88.0,
+            "returns": [1.0, 2.0, 3.0], "regrets": [88.0, 88.0, 88.0], "status": "ok"}]
+    ceiling = next(r for r in summarise(one) if r["method"] == "full-info")
+    assert ceiling["stderr_basis"] == "episodes" and ceiling["stderr_return"] == pytest.approx(1 / math.sqrt(3))
 
 
 @pytest.mark.slow

@@ -100,14 +100,22 @@ def _ceiling_rows(records) -> list[dict]:
     """The full-information return per variant (``return + regret`` of any cell on a seed's
     evaluation episodes), as a reference row ``full-info`` with zero regret."""
     per_seed: dict[str, dict[int, float]] = defaultdict(dict)
+    per_episode: dict[str, dict[int, np.ndarray]] = defaultdict(dict)  # one seed: its episodes give the error
     for r in records:
         per_seed[r["variant"]][r.get("seed", 0)] = r["mean_return"] + r["mean_regret"]
+        if r.get("returns") and r.get("regrets"):
+            per_episode[r["variant"]][r.get("seed", 0)] = np.asarray(r["returns"], float) + np.asarray(r["regrets"], float)
     rows = []
     for variant, by_seed in per_seed.items():
         v = np.array(list(by_seed.values()))
+        if v.size > 1:
+            se, basis = _stderr(v), "seeds"
+        else:
+            episodes = next(iter(per_episode[variant].values()), np.array([]))
+            se, basis = _stderr(episodes), "episodes"
         rows.append({"variant": variant, "method": "full-info", "train_episodes": None, "n_seeds": v.size,
-                     "mean_return": float(v.mean()), "stderr_return": _stderr(v) if v.size > 1 else float("nan"),
-                     "mean_regret": 0.0, "stderr_regret": 0.0, "stderr_basis": "seeds", "mean_train_seconds": None})
+                     "mean_return": float(v.mean()), "stderr_return": se,
+                     "mean_regret": 0.0, "stderr_regret": 0.0, "stderr_basis": basis, "mean_train_seconds": None})
     return rows
 
 
