@@ -74,7 +74,7 @@ class TrainConfig:
     # actions; the model still learns by Trace_ELBO); "both" = their sum. Measured (README): with the
     # true model fixed, "sleep" infers position far better; in joint training it did not help.
     guide_objective: Literal["elbo", "sleep", "both"] = "elbo"
-    sleep_weight: float = 1.0  # weight of the sleep term for "both" (for "sleep" only its sign matters)
+    sleep_weight: float = 1.0  # weight of the sleep term for "both" (unused by "sleep": that term alone trains the guide)
     num_threads: int = 1
     device: str = "cpu"
     pyro_validation: bool = False
@@ -267,8 +267,7 @@ class Trainer:
         pyro.clear_param_store()
         if resumed is not None:
             self._restore(resumed)
-        self.wake_sleep = config.guide_objective != "elbo" and config.mode != "rewards-only"
-        if self.wake_sleep:
+        if config.guide_objective != "elbo" and config.mode != "rewards-only":
             self._elbo = Trace_ELBO()
             guide_fn = self._guide_fn if config.guide_objective == "both" else self._guide_fn_no_grad
             self.svi = SVI(self._model_fn, guide_fn, self.optim, loss=self._elbo.differentiable_loss, loss_and_grads=self._wake_sleep_loss_and_grads)
@@ -296,10 +295,9 @@ class Trainer:
             return self._guide_fn(*args, **kwargs)
 
     def sleep_loss(self, act: torch.Tensor, n_total: int) -> torch.Tensor:
-        """``-log q(s | o, r, a)`` summed over trajectories the model simulates for the actions
-        ``act [B, T]``, scaled like the ELBO's plate (``n_total / B``); gradients reach the guide only."""
-        states, obs, rew = self.model.simulate(act, with_rewards=self.use_rewards and self.guide.config.reward_input)
-        return -(n_total / act.shape[0]) * self.guide.log_prob(states, obs, act, rew).sum()
+        """The sleep term of a batch with actions ``act [B, T]``, summed and scaled like the ELBO's
+        plate (``n_total / B``)."""
+        return (n_total / act.shape[0]) * sleep_term(self.model, self.guide, act, self.use_rewards).sum()
 
     def _wake_sleep_loss_and_grads(self, model, guide, obs, act, index, annealing, rew=None, *, n_total):
         """Backpropagate the ELBO (the model's objective) and the guide's sleep term; return the
@@ -476,6 +474,13 @@ class Trainer:
         }
 
 
+def sleep_term(model: DelipModel, guide: DelipGuide, actions: torch.Tensor, with_rewards: bool = True) -> torch.Tensor:
+    """``-log q(s | o, r, a)`` per trajectory ``[B]`` of episodes the model simulates for the action
+    sequences ``actions [B, T]``: the sleep phase's loss. Gradients reach the guide only."""
+    states, obs, rew = model.simulate(actions, with_rewards=with_rewards and guide.config.reward_input)
+    return -guide.log_prob(states, obs, actions, rew)
+
+
 def fit_guide(
     model: DelipModel, guide: DelipGuide, actions: torch.Tensor, steps: int, batch_size: int = 100, lr: float = 3e-3, with_rewards: bool = True
 ) -> list[float]:
@@ -486,8 +491,7 @@ def fit_guide(
     losses = []
     for _ in range(steps):
         act = actions[torch.randint(0, len(actions), (batch_size,))]
-        states, obs, rew = model.simulate(act, with_rewards=with_rewards and guide.config.reward_input)
-        loss = -guide.log_prob(states, obs, act, rew).mean() / act.shape[1]
+        loss = sleep_term(model, guide, act, with_rewards).mean() / act.shape[1]
         opt.zero_grad()
         loss.backward()
         opt.step()

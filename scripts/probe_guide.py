@@ -29,7 +29,7 @@ from delip_pyro.guide import GuideConfig
 from delip_pyro.model import ModelConfig
 from delip_pyro.posterior import posterior_inference_data
 from delip_pyro.simulator import OracleSimulator
-from delip_pyro.training import build
+from delip_pyro.training import build, sleep_term
 
 
 def main(argv=None) -> int:
@@ -63,8 +63,7 @@ def main(argv=None) -> int:
         if args.elbo_weight:
             loss = loss + args.elbo_weight * elbo.differentiable_loss(model.model, guide.guide, obs[idx], act[idx], rew[idx]) / steps_total
         if args.sleep_weight:
-            s_sim, o_sim, r_sim = model.simulate(act[idx])
-            loss = loss - args.sleep_weight * guide.log_prob(s_sim, o_sim, act[idx], r_sim).sum() / steps_total
+            loss = loss + args.sleep_weight * sleep_term(model, guide, act[idx]).sum() / steps_total
         opt.zero_grad()
         loss.backward()
         opt.step()
