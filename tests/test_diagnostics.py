@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from delip_pyro.cli import main
@@ -101,3 +102,20 @@ def test_alignment_maps_latents_back_to_positions():
     al = align(s, x, "affine")
     np.testing.assert_allclose(al.to_position(s), x, atol=0.1)
     assert al.r2 > 0.999
+
+
+def test_reference_model_matches_the_true_signals_and_refuses_other_models():
+    from delip_pyro.diagnostics import fit_reference_model
+    from delip_pyro.guide import GuideConfig
+    from delip_pyro.model import ModelConfig
+    from delip_pyro.training import build
+
+    data = collect_random(200, seed=0, n_steps=30)
+    model, _ = build(ModelConfig(latent_dim=1, hidden_dim=32), GuideConfig())
+    fit_reference_model(model, data)
+    x = np.array([-3.0, 0.0, 3.0, 6.0, 9.0])  # where these robots go most: the goal door at 6 and no door
+    pred = model.observation_params(torch.as_tensor(x, dtype=torch.float32)[:, None])[0].detach().numpy()
+    assert np.array_equal(pred > 0.5, DoorsPOMDP(data.env_config).signal_means(x) > 0.5)
+    assert not any(p.requires_grad for p in model.parameters())
+    with pytest.raises(ValueError, match="1-D model"):
+        fit_reference_model(build(ModelConfig(latent_dim=2), GuideConfig())[0], data)
