@@ -74,6 +74,8 @@ def main(argv=None) -> int:
                    help="default: ModelConfig's (zero offsets); random: offsets ~ N(0, 1); "
                         "true-dynamics: offsets -1, +1, 0 (the answer), to test the map alone")
     p.add_argument("--fix-prior", action="store_true", help="hold p(s_1) at N(0, 5): fixes the latent's scale (a gauge)")
+    p.add_argument("--freeze-transition-steps", type=int, default=0,
+                   help="hold the transition fixed for this many first steps, so the observation map forms first")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="also write the result as JSON here")
     args = p.parse_args(argv)
@@ -102,7 +104,10 @@ def main(argv=None) -> int:
         loss = -grid_filter(model, grid, obs[idx], act[idx], rew[idx])[0].sum() / (100 * T)
         opt.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        if step < args.freeze_transition_steps:
+            for q in model.transition.parameters():
+                q.grad = None
+        torch.nn.utils.clip_grad_norm_([q for q in model.parameters() if q.grad is not None], 10.0)
         opt.step()
         step += 1
         if step % 100 == 0:
