@@ -215,13 +215,28 @@ def collect_random(
     T = config.horizon if n_steps is None else n_steps
     if T < 1:
         raise ValueError(f"n_steps must be >= 1, got {T}")
-    pomdp = DoorsPOMDP(config)
     rng = np.random.default_rng(seed)
-    obs = np.empty((n_episodes, T, OBS_DIM), np.float32)
     acts = rng.integers(0, N_ACTIONS, size=(n_episodes, T))
-    rews = np.empty((n_episodes, T), np.float32)
-    pos = np.empty((n_episodes, T), np.float32)
-    x = pomdp.sample_initial(n_episodes, rng)
+    x0 = DoorsPOMDP(config).sample_initial(n_episodes, rng)
+    return _roll_out(config, x0, acts, rng, seed, "uniform_random")
+
+
+def roll_out(x0, actions, seed: int, config: DoorsConfig | None = None) -> TrajectoryDataset:
+    """Episodes of the true task from given starts ``x0 [n]`` under given ``actions [n, T]`` (an
+    open-loop policy): for hand-picked test cases and illustrations."""
+    actions = np.asarray(actions, dtype=np.int64)
+    x0 = np.asarray(x0, dtype=np.float64)
+    if actions.ndim != 2 or x0.shape != actions.shape[:1]:
+        raise ValueError(f"roll_out needs x0 [n] and actions [n, T]; got {list(x0.shape)} and {list(actions.shape)}")
+    return _roll_out(config or DoorsConfig(), x0, actions, np.random.default_rng(seed), seed, "given_actions")
+
+
+def _roll_out(config: DoorsConfig, x: np.ndarray, acts: np.ndarray, rng: np.random.Generator, seed: int, policy: str) -> TrajectoryDataset:
+    pomdp = DoorsPOMDP(config)
+    n, T = acts.shape
+    obs = np.empty((n, T, OBS_DIM), np.float32)
+    rews = np.empty((n, T), np.float32)
+    pos = np.empty((n, T), np.float32)
     o = pomdp.observe(x, rng)
     for t in range(T):
         obs[:, t], pos[:, t] = o, x
@@ -230,7 +245,7 @@ def collect_random(
     meta = {
         "env": config.to_dict(),
         "seed": seed,
-        "policy": "uniform_random",
+        "policy": policy,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "package_version": __version__,
     }

@@ -222,3 +222,13 @@ def test_balanced_sampler_state_round_trip():
     a = s.sample()
     s.load_state_dict(state)
     np.testing.assert_array_equal(s.sample(), a)
+
+
+def test_roll_out_follows_given_starts_and_actions():
+    from delip_pyro.data import roll_out
+
+    d = roll_out([0.0, 10.0], [[1] * 5, [2] * 5], seed=0)
+    assert d.positions.shape == (2, 5) and d.metadata["policy"] == "given_actions"
+    assert np.allclose(d.positions[0], np.arange(5), atol=0.5) and np.allclose(d.positions[1], 10.0)
+    with pytest.raises(ValueError, match="x0 \\[n\\] and actions \\[n, T\\]"):
+        roll_out([0.0], [[1] * 5, [2] * 5], seed=0)

@@ -6,7 +6,7 @@ import pytest
 import torch
 from pyro.infer import Trace_ELBO
 
-from delip_pyro.data import collect_random
+from delip_pyro.data import collect_random, roll_out
 from delip_pyro.guide import GuideConfig
 from delip_pyro.model import ModelConfig
 from delip_pyro.posterior import (
@@ -108,22 +108,6 @@ def test_plots_draw(setup):
         plot_belief(pos, np.ones(3))
 
 
-def _episodes_from(x0, actions, env, seed):
-    """Run the true task from given starts ``x0 [n]`` with given ``actions [n, T]``."""
-    from delip_pyro.data import TrajectoryDataset
-    from delip_pyro.envs import DoorsPOMDP
-
-    pomdp, rng = DoorsPOMDP(env), np.random.default_rng(seed)
-    n, T = actions.shape
-    obs, pos, rew = np.empty((n, T, 3), np.float32), np.empty((n, T), np.float32), np.empty((n, T), np.float32)
-    x = np.asarray(x0, dtype=np.float64)
-    o = pomdp.observe(x, rng)
-    for t in range(T):
-        obs[:, t], pos[:, t] = o, x
-        x, o, rew[:, t] = pomdp.step(x, actions[:, t], rng)
-    return TrajectoryDataset(obs, actions.astype(np.int64), rew, pos, {"env": env.to_dict(), "seed": seed, "policy": "given"})
-
-
 def test_the_posterior_concentrates_on_the_true_position_on_an_easy_trajectory():
     """A known-good model (true dynamics, nets regressed on positions) and a guide trained against it
     by the sleep phase; robots that start in front of the goal door see it at once, so the posterior
@@ -140,7 +124,7 @@ def test_the_posterior_concentrates_on_the_true_position_on_an_easy_trajectory()
     fit_reference_model(model, data, steps=800)
     losses = fit_guide(model, guide, data_tensors(data)[1], steps=2000)
     assert np.mean(losses[-100:]) < np.mean(losses[:10]) - 1.0
-    easy = _episodes_from([6.0, 6.0], np.random.default_rng(1).integers(0, 3, size=(2, 20)), env, seed=1)
+    easy = roll_out([6.0, 6.0], np.random.default_rng(1).integers(0, 3, size=(2, 20)), seed=1, config=env)
     idata = posterior_inference_data(model, guide, easy, n_draws=200, seed=0)
     s = idata.posterior["latent_path"].values[..., 0]  # [chain, draw, episode, time]
     truth = easy.positions
