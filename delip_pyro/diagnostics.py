@@ -88,8 +88,12 @@ def align(states: np.ndarray, positions: np.ndarray, method: str = "affine") -> 
     coef, *_ = np.linalg.lstsq(X, x, rcond=None)
     resid = x - X @ coef
     r2 = float(1 - resid.var() / x.var()) if x.var() > 0 else 0.0
-    # typical latent at each position: affine regression of the latent on position
-    A = np.stack([x, np.ones_like(x)], axis=1)
+    # the latent of each position: regress the latent on its own position estimate u = coef . [s, 1],
+    # not on the true x. A posterior mean is calibrated (E[x | s] = s for the exact one) but shrunk
+    # towards the prior where it is unsure, so regressing s on x would underestimate the slope and
+    # misplace every door; on u the map is consistent: coef . [to_latent(x), 1] = x.
+    u = X @ coef
+    A = np.stack([u, np.ones_like(u)], axis=1)
     sc, *_ = np.linalg.lstsq(A, s, rcond=None)  # [2, D]
     if method == "affine":
         return Alignment("affine", r2, sc[0].tolist(), sc[1].tolist(), position_coef=coef.tolist())

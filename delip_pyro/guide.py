@@ -106,7 +106,8 @@ class DelipGuide(nn.Module):
         out = (self.out_start if start else self.out)(hid)
         lead = out.shape[:-1]
         delta = out[..., K : K + K * D].reshape(lead + (K, D))
-        scales = clamped_scale(out[..., K + K * D :].reshape(lead + (K, D)), self.clamp_on, self.model_config)
+        # the steps share the transition's clamp; the start shares the others'
+        scales = clamped_scale(out[..., K + K * D :].reshape(lead + (K, D)), self.clamp_on, self.model_config, transition=not start)
         return delta, scales, out[..., :K]
 
     def step_distribution(self, pre_t: torch.Tensor, s_prev: torch.Tensor, start: bool = False) -> MixtureOfDiagNormals:

@@ -32,15 +32,29 @@ class ModelConfig:
     transition_hidden: int = 100  # gated transition only
     hidden_dim: int = 100  # observation and reward MLPs: 3 linear layers, ReLU
     clamp_log_var: float = -3.0  # the paper's clamp value
+    # the transition's (and the guide's steps') clamp value; None: clamp_log_var. Tighter than the
+    # paper's -3 (sd 0.08 instead of 0.22; the task's motion noise is 0.1), it holds the latent to dead
+    # reckoning while the maps form: the first runs to find doors (README)
+    clamp_transition_log_var: float | None = -5.0
     clamp_mode: Literal["fix", "floor"] = "fix"  # fix: log-var := clamp; floor: max(log-var, clamp)
     clamp_prior: bool = False  # clamp the prior's variance too (its spread encodes where robots start)
     clamp_transition: bool = True  # clamp the transition's variance (False: only observation, reward)
     min_log_var: float = -9.0  # always-on numerical bounds, identical in both views
     max_log_var: float = 6.0
     init_prior_std: float = 5.0
-    # std of the initial per-action transition offsets: random ones (std 1) stuck the transition in
-    # a wrong action structure ("open" moving, "right" static); from zero it found left/right/open
-    init_action_offset: float = 0.0
+    # the observation and reward nets read s / net_input_scale: a ReLU net's first-layer kinks start
+    # within a few units of 0, so on the latent's scale (positions +-15 at init_prior_std 5) features
+    # far out (outer doors, walls) would have few kinks to use. 1: the raw latent. Measured (README):
+    # with it the latent spans the corridor; without, the map forms in a compressed, two-door world
+    net_input_scale: float = 5.0
+    # False: p(s_1) stays N(0, init_prior_std^2), a gauge that fixes the latent's origin and scale;
+    # learned, it shrank with a guide that could not yet place the starts, and pulled them together
+    learn_prior: bool = False
+    # std of the initial per-action transition offsets. Random ones (std 1) need the transition frozen
+    # for the first epochs (TrainConfig.freeze_transition_epochs) while the maps form around a latent
+    # that moves; unfrozen from the start they stuck in a wrong action structure, and from zero the
+    # latent had no motion for a map to form around
+    init_action_offset: float = 1.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.latent_dim, int) and self.latent_dim >= 1):
@@ -51,21 +65,33 @@ class ModelConfig:
             raise ValueError(f"clamp_mode must be 'fix' or 'floor', got {self.clamp_mode!r}")
         if not self.min_log_var < self.max_log_var:
             raise ValueError("min_log_var must be below max_log_var")
+        if not self.net_input_scale > 0:
+            raise ValueError(f"net_input_scale must be > 0, got {self.net_input_scale}")
         if self.hidden_dim < 1 or self.transition_hidden < 1:
             raise ValueError("hidden sizes must be >= 1")
 
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_saved(cls, d: dict) -> "ModelConfig":
+        """The configuration a checkpoint was trained with; fields it predates keep the behaviour
+        of its time (the raw latent, a learned prior, one clamp value), not today's defaults."""
+        return cls(**{"net_input_scale": 1.0, "learn_prior": True, "clamp_transition_log_var": None, **d})
 
-def clamped_scale(log_var: torch.Tensor, clamp_on: torch.Tensor | None, config: ModelConfig) -> torch.Tensor:
+
+def clamped_scale(log_var: torch.Tensor, clamp_on: torch.Tensor | None, config: ModelConfig, transition: bool = False) -> torch.Tensor:
     """``exp(log_var / 2)`` with the paper's early clamp mixed in by ``clamp_on`` (0. or 1.) and the
-    always-on bounds. The one rule for the model's plain-torch and Pyro views, and the guide."""
+    always-on bounds. The one rule for the model's plain-torch and Pyro views, and the guide;
+    ``transition`` selects the transition's clamp value."""
     if clamp_on is not None:
+        value = config.clamp_log_var
+        if transition and config.clamp_transition_log_var is not None:
+            value = config.clamp_transition_log_var
         if config.clamp_mode == "fix":
-            clamped = torch.full_like(log_var, config.clamp_log_var)
+            clamped = torch.full_like(log_var, value)
         else:
-            clamped = log_var.clamp_min(config.clamp_log_var)
+            clamped = log_var.clamp_min(value)
         log_var = clamp_on * clamped + (1 - clamp_on) * log_var
     return torch.exp(0.5 * log_var.clamp(config.min_log_var, config.max_log_var))
 
@@ -122,6 +148,9 @@ class DelipModel(nn.Module):
         self.latent_dim = D
         self.prior_loc = nn.Parameter(torch.zeros(D))
         self.prior_log_var = nn.Parameter(torch.full((D,), 2.0 * torch.log(torch.tensor(config.init_prior_std)).item()))
+        if not config.learn_prior:
+            self.prior_loc.requires_grad_(False)
+            self.prior_log_var.requires_grad_(False)
         if config.transition == "linear":
             self.transition = LinearTransition(D, config.init_action_offset)
         else:
@@ -146,7 +175,7 @@ class DelipModel(nn.Module):
 
     def scale_from_log_var(self, log_var: torch.Tensor, part: str) -> torch.Tensor:
         """Standard deviation of ``part``'s distribution from a log-variance (clamp, then bounds)."""
-        return clamped_scale(log_var, self.clamp_on[CLAMP_PARTS.index(part)], self.config)
+        return clamped_scale(log_var, self.clamp_on[CLAMP_PARTS.index(part)], self.config, transition=part == "transition")
 
     # ---- plain torch view (used by simulators; no Pyro) ------------------------------------
     def prior_params(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -160,12 +189,12 @@ class DelipModel(nn.Module):
 
     def observation_params(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``s [n, D]`` -> ``(loc [n, 3], scale [n, 3])`` of ``p(o | s)``."""
-        out = self.observation(s)
+        out = self.observation(s / self.config.net_input_scale)
         return out[..., :OBS_DIM], self.scale_from_log_var(out[..., OBS_DIM:], "observation")
 
     def reward_params(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``s [n, D]``, ``a [n]`` long -> ``(loc [n], scale [n])`` of ``p(r | s, a)``."""
-        out = self.reward(torch.cat([s, F.one_hot(a, N_ACTIONS).to(s.dtype)], dim=-1))
+        out = self.reward(torch.cat([s / self.config.net_input_scale, F.one_hot(a, N_ACTIONS).to(s.dtype)], dim=-1))
         return out[..., 0], self.scale_from_log_var(out[..., 1], "reward")
 
     @torch.no_grad()
@@ -201,12 +230,14 @@ class DelipModel(nn.Module):
         n_total: int | None = None,
         annealing: torch.Tensor | float = 1.0,
         register: bool = True,
+        likelihood_scale: torch.Tensor | float = 1.0,
     ) -> torch.Tensor:
         """Pyro model over a mini-batch: ``observations [B, T, 3]``, ``actions [B, T]``, ``rewards [B, T]``.
 
         ``rewards=None`` switches the reward site off (reward-free pretraining). ``index [B]`` are
         the batch's episode indices among ``n_total`` (the plate subsamples and rescales).
-        Latent sites ``s_1 .. s_T`` have shape ``[B, D]``; ``annealing`` scales them (KL annealing).
+        Latent sites ``s_1 .. s_T`` have shape ``[B, D]``; ``annealing`` scales them (KL annealing);
+        ``likelihood_scale`` scales the observation and reward sites (deterministic annealing).
         Returns the sampled states ``[B, T, D]``. ``register=False`` scores without registering the
         parameters with Pyro (evaluation).
         """
@@ -229,14 +260,15 @@ class DelipModel(nn.Module):
             s = torch.stack(states, dim=1)  # [B, T, D]
             flat = s.reshape(B * T, -1)
             o_loc, o_scale = self.observation_params(flat)
-            pyro.sample(
-                "obs",
-                dist.Normal(o_loc.reshape(B, T, OBS_DIM), o_scale.reshape(B, T, OBS_DIM)).to_event(2),
-                obs=observations,
-            )
-            if rewards is not None:
-                r_loc, r_scale = self.reward_params(flat, actions.reshape(-1))
-                pyro.sample("reward", dist.Normal(r_loc.reshape(B, T), r_scale.reshape(B, T)).to_event(1), obs=rewards)
+            with poutine.scale(scale=likelihood_scale):
+                pyro.sample(
+                    "obs",
+                    dist.Normal(o_loc.reshape(B, T, OBS_DIM), o_scale.reshape(B, T, OBS_DIM)).to_event(2),
+                    obs=observations,
+                )
+                if rewards is not None:
+                    r_loc, r_scale = self.reward_params(flat, actions.reshape(-1))
+                    pyro.sample("reward", dist.Normal(r_loc.reshape(B, T), r_scale.reshape(B, T)).to_event(1), obs=rewards)
         return s
 
     def _register(self) -> None:
@@ -254,7 +286,7 @@ def load_model(path, device="cpu") -> DelipModel:
 
     ck = load_checkpoint(path, "delip-model")
     try:
-        model = DelipModel(ModelConfig(**ck["model_config"]))
+        model = DelipModel(ModelConfig.from_saved(ck["model_config"]))
         model.load_state_dict(ck["model_state"])
     except (KeyError, TypeError, RuntimeError) as e:
         raise CheckpointError(f"{path}: not a usable DELIP model checkpoint: {e}") from None

@@ -13,6 +13,7 @@ import contextlib
 import json
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -61,8 +62,18 @@ class TrainConfig:
     lr_decay: float = 1.0  # ClippedAdam's per-step learning-rate decay
     weight_decay: float = 0.0
     clamp_epochs: int = 1000  # epochs with every log-variance clamped (see ModelConfig.clamp_mode)
+    # epochs at the start with the transition held at its initial values, so the observation and
+    # reward maps form around a latent that already moves with the actions ("map first"; needs
+    # nonzero ModelConfig.init_action_offset). 0: off. Measured (README): with it the transition found
+    # left/right opposite with steps near the position's scale
+    freeze_transition_epochs: int = 10
     annealing_epochs: int = 20  # KL annealing: latent sites scaled from min_annealing to 1; 0: off
     min_annealing: float = 0.1
+    # deterministic annealing: the observation and reward sites scaled from temper_start to 1 over
+    # the first temper_epochs (a flatter posterior while the maps form, against early commitment
+    # to a wrong map); 0: off
+    temper_epochs: int = 0
+    temper_start: float = 0.1
     holdout_fraction: float = 0.1
     eval_episodes: int = 200  # held-out episodes scored each epoch (at most)
     patience: int = 100  # stop when the held-out ELBO has not improved for this many epochs; 0: never
@@ -93,9 +104,11 @@ class TrainConfig:
         for name in ("max_epochs", "batch_size", "n_bins", "checkpoint_every", "num_threads", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("max_steps", "clamp_epochs", "annealing_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+        for name in ("max_steps", "clamp_epochs", "freeze_transition_epochs", "temper_epochs", "annealing_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.temper_start <= 1:
+            raise ValueError(f"temper_start must be in (0, 1], got {self.temper_start}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0 < self.holdout_fraction < 1:
@@ -214,12 +227,12 @@ class Trainer:
         if resumed is not None:
             if resumed["seed"] != seed:
                 raise TrainingError(f"{self.out}: was trained with seed {resumed['seed']}, not {seed}")
-            model_config = ModelConfig(**resumed["model_config"])
+            model_config = ModelConfig.from_saved(resumed["model_config"])
             guide_config = GuideConfig(**resumed["guide_config"])
             self.pretrained_path = resumed.get("pretrained")
         elif config.mode == "rewards-only":
             pre = load_checkpoint(pretrained, CHECKPOINT_KIND)
-            model_config = ModelConfig(**pre["model_config"])
+            model_config = ModelConfig.from_saved(pre["model_config"])
             guide_config = GuideConfig(**pre["guide_config"])
             self.pretrained_path = str(pretrained)
         else:
@@ -267,12 +280,7 @@ class Trainer:
         pyro.clear_param_store()
         if resumed is not None:
             self._restore(resumed)
-        if config.guide_objective != "elbo" and config.mode != "rewards-only":
-            self._elbo = Trace_ELBO()
-            guide_fn = self._guide_fn if config.guide_objective == "both" else self._guide_fn_no_grad
-            self.svi = SVI(self._model_fn, guide_fn, self.optim, loss=self._elbo.differentiable_loss, loss_and_grads=self._wake_sleep_loss_and_grads)
-        else:
-            self.svi = SVI(self._model_fn, self._guide_fn, self.optim, JitTrace_ELBO() if config.elbo == "jit" else Trace_ELBO())
+        self.svi = self._make_svi()
 
     # ---- pieces -----------------------------------------------------------------------------
     def _make_optim(self):
@@ -282,11 +290,19 @@ class Trainer:
             return ClippedAdam(dict(args, clip_norm=c.clip_norm, lrd=c.lr_decay))
         return Adam(args)
 
-    # (tensors positional, constants as keywords: what JitTrace_ELBO can trace)
-    def _model_fn(self, obs, act, index, annealing, rew=None, *, n_total):
-        return self.model.model(obs, act, rew, index=index, n_total=n_total, annealing=annealing)
+    def _make_svi(self) -> SVI:
+        c = self.config
+        if c.guide_objective != "elbo" and c.mode != "rewards-only":
+            self._elbo = Trace_ELBO()
+            guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
+            return SVI(self._model_fn, guide_fn, self.optim, loss=self._elbo.differentiable_loss, loss_and_grads=self._wake_sleep_loss_and_grads)
+        return SVI(self._model_fn, self._guide_fn, self.optim, JitTrace_ELBO() if c.elbo == "jit" else Trace_ELBO())
 
-    def _guide_fn(self, obs, act, index, annealing, rew=None, *, n_total):
+    # (tensors positional, constants as keywords: what JitTrace_ELBO can trace)
+    def _model_fn(self, obs, act, index, annealing, temper, rew=None, *, n_total):
+        return self.model.model(obs, act, rew, index=index, n_total=n_total, annealing=annealing, likelihood_scale=temper)
+
+    def _guide_fn(self, obs, act, index, annealing, temper, rew=None, *, n_total):
         return self.guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing, register=self.config.mode != "rewards-only")
 
     def _guide_fn_no_grad(self, *args, **kwargs):
@@ -299,10 +315,10 @@ class Trainer:
         plate (``n_total / B``)."""
         return (n_total / act.shape[0]) * sleep_term(self.model, self.guide, act, self.use_rewards).sum()
 
-    def _wake_sleep_loss_and_grads(self, model, guide, obs, act, index, annealing, rew=None, *, n_total):
+    def _wake_sleep_loss_and_grads(self, model, guide, obs, act, index, annealing, temper, rew=None, *, n_total):
         """Backpropagate the ELBO (the model's objective) and the guide's sleep term; return the
         ELBO's loss, which is what the log reports."""
-        elbo_loss = self._elbo.differentiable_loss(model, guide, obs, act, index, annealing, rew, n_total=n_total)
+        elbo_loss = self._elbo.differentiable_loss(model, guide, obs, act, index, annealing, temper, rew, n_total=n_total)
         sleep = self.sleep_loss(act, n_total)
         weight = self.config.sleep_weight if self.config.guide_objective == "both" else 1.0
         (elbo_loss + weight * sleep).backward()
@@ -320,6 +336,12 @@ class Trainer:
             return 1.0
         return min(1.0, c.min_annealing + (1.0 - c.min_annealing) * epoch / c.annealing_epochs)
 
+    def _temper(self, epoch: int) -> float:
+        c = self.config
+        if c.temper_epochs == 0 or c.mode == "rewards-only":
+            return 1.0
+        return min(1.0, c.temper_start + (1.0 - c.temper_start) * epoch / c.temper_epochs)
+
     def _set_clamp(self, epoch: int) -> None:
         on = epoch < self.config.clamp_epochs
         if self.config.mode == "rewards-only":
@@ -327,6 +349,13 @@ class Trainer:
         else:
             self.model.set_variance_clamp(on)
             self.guide.set_variance_clamp(on)
+
+    def _set_transition_frozen(self, epoch: int) -> None:
+        if self.config.mode == "rewards-only":
+            return
+        train = epoch >= self.config.freeze_transition_epochs
+        for p in self.model.transition.parameters():
+            p.requires_grad_(train)
 
     def _params_finite(self) -> bool:
         return all(torch.isfinite(p).all() for p in list(self.model.parameters()) + list(self.guide.parameters()))
@@ -397,14 +426,20 @@ class Trainer:
         self.stop_reason = None
         # this run's modules own the parameter names (the optimizer keeps its state per tensor)
         pyro.clear_param_store()
+        # frozen parameters (requires_grad False) are left out of the param store, as intended
+        warnings.filterwarnings("ignore", message=".*was not registered in the param store")
+        if c.elbo == "jit":  # a compiled loss holds the names of the param store it was traced with
+            self.svi = self._make_svi()
         try:
             while self.epoch < max_epochs:
                 self._set_clamp(self.epoch)
+                self._set_transition_frozen(self.epoch)
                 ann = torch.tensor(self._annealing(self.epoch), device=self.device)
+                temper = torch.tensor(self._temper(self.epoch), device=self.device)
                 losses = []
                 for idx in self.sampler:
                     index = torch.as_tensor(idx, device=self.device)
-                    args = (self.obs[index], self.act[index], index, ann)
+                    args = (self.obs[index], self.act[index], index, ann, temper)
                     if self.rew is not None:
                         args += (self.rew[index],)
                     with self._step_context():
@@ -438,6 +473,7 @@ class Trainer:
                     "heldout_elbo_per_step": held,
                     "clamped": self.epoch - 1 < c.clamp_epochs,
                     "annealing": float(ann),
+                    "likelihood_scale": float(temper),
                     "elapsed_s": round(self.elapsed_s, 2),
                     "seconds_per_step": round(self.elapsed_s / max(1, self.step), 4),
                 }
@@ -445,6 +481,9 @@ class Trainer:
                 self._log(row, fresh_log)
                 fresh_log = False
                 if bar is not None:
+                    if c.time_budget_s and self.epoch > 0:  # the budget may end the run first: resize the bar (and its ETA)
+                        left = math.ceil(max(0.0, c.time_budget_s - self.elapsed_s) / (self.elapsed_s / self.epoch))
+                        bar.total = min(total, self.epoch + left)
                     bar.update(1)
                     bar.set_postfix(train=f"{train_elbo:.3f}", heldout=f"{held:.3f}", s_step=f"{row['seconds_per_step']:.3f}")
                 if c.max_steps and self.step >= c.max_steps:
@@ -504,7 +543,7 @@ def load_model_and_guide(path: str | Path, device="cpu") -> tuple[DelipModel, De
     """``(model, guide, checkpoint dict)`` from a training checkpoint, both in eval mode."""
     ck = load_checkpoint(path, CHECKPOINT_KIND)
     try:
-        model, guide = build(ModelConfig(**ck["model_config"]), GuideConfig(**ck["guide_config"]))
+        model, guide = build(ModelConfig.from_saved(ck["model_config"]), GuideConfig(**ck["guide_config"]))
         model.load_state_dict(ck["model_state"])
         guide.load_state_dict(ck["guide_state"])
     except (KeyError, TypeError, RuntimeError) as e:

@@ -28,9 +28,10 @@ from delip_pyro.model import N_ACTIONS, DelipModel, ModelConfig
 from delip_pyro.training import data_tensors
 
 
-def grid_filter(model: DelipModel, grid: torch.Tensor, obs, act, rew=None) -> tuple[torch.Tensor, torch.Tensor]:
+def grid_filter(model: DelipModel, grid: torch.Tensor, obs, act, rew=None, temperature: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Exact ``log p(o, r | a)`` per trajectory ``[B]`` and filtering means ``[B, T]`` of a 1-D model
-    on ``grid [G]``; ``obs [B, T, 3]``, ``act [B, T]``, ``rew [B, T]`` or None."""
+    on ``grid [G]``; ``obs [B, T, 3]``, ``act [B, T]``, ``rew [B, T]`` or None. ``temperature`` < 1
+    weighs the observations and rewards by it (deterministic annealing: a flatter posterior)."""
     G, h = len(grid), float(grid[1] - grid[0])
     g = grid[:, None]
     loc0, scale0 = model.prior_params()
@@ -47,6 +48,7 @@ def grid_filter(model: DelipModel, grid: torch.Tensor, obs, act, rew=None) -> tu
         r_loc, r_scale = model.reward_params(g.repeat(N_ACTIONS, 1), torch.arange(N_ACTIONS).repeat_interleave(G))
         r_loc, r_scale = r_loc.view(N_ACTIONS, G), r_scale.view(N_ACTIONS, G)
         log_e = log_e + torch.distributions.Normal(r_loc[act], r_scale[act]).log_prob(rew[..., None])
+    log_e = temperature * log_e
     B, T = act.shape
     la = log_p0 + log_e[:, 0]
     total, means, alpha = torch.zeros(B), [], None
@@ -59,6 +61,36 @@ def grid_filter(model: DelipModel, grid: torch.Tensor, obs, act, rew=None) -> tu
         alpha = torch.exp(la - c)
         means.append(alpha @ grid)
     return total, torch.stack(means, 1)
+
+
+@torch.no_grad()
+def true_signals_log_likelihood(data, grid: torch.Tensor, log_var: float = -3.0) -> float:
+    """The reference for the fit: exact ``log p(o, r | a)`` per step of the task's own signals and
+    rewards (latent = position, prior N(0, 5), linear moves -1 / +1 / 0 without the walls' clipping),
+    every standard deviation at the clamp's ``exp(log_var / 2)``: the best the model class can do."""
+    from delip_pyro.envs import DoorsPOMDP
+
+    pomdp, env = DoorsPOMDP(data.env_config), data.env_config
+    obs, act, rew = data_tensors(data)
+    sd = float(np.exp(0.5 * log_var))
+    h = float(grid[1] - grid[0])
+    x = np.clip(grid.numpy(), env.x_min, env.x_max)
+    log_p0 = torch.log_softmax(torch.distributions.Normal(env.init_mean, env.init_std).log_prob(grid), 0)
+    scale = (sd**2 + (h / 2) ** 2) ** 0.5
+    P = torch.stack([torch.softmax(torch.distributions.Normal(grid[:, None] + d, scale).log_prob(grid[None, :]), 1) for d in (-1.0, 1.0, 0.0)])
+    o_mean = torch.as_tensor(pomdp.signal_means(x), dtype=torch.float32)
+    r_mean = torch.as_tensor(np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(N_ACTIONS)]), dtype=torch.float32)
+    log_e = torch.distributions.Normal(o_mean, sd).log_prob(obs[:, :, None, :]).sum(-1)
+    log_e = log_e + torch.distributions.Normal(r_mean[act], sd).log_prob(rew[..., None])
+    B, T = act.shape
+    la, total, alpha = log_p0 + log_e[:, 0], torch.zeros(B), None
+    for t in range(T):
+        if alpha is not None:
+            pred = torch.einsum("bi,kij->kbj", alpha, P).gather(0, act[:, t - 1].view(1, -1, 1).expand(1, B, len(grid)))[0]
+            la = torch.log(pred.clamp_min(1e-30)) + log_e[:, t]
+        c = torch.logsumexp(la, -1, keepdim=True)
+        total, alpha = total + c[:, 0], torch.exp(la - c)
+    return float(total.mean() / T)
 
 
 def main(argv=None) -> int:
@@ -76,14 +108,24 @@ def main(argv=None) -> int:
     p.add_argument("--fix-prior", action="store_true", help="hold p(s_1) at N(0, 5): fixes the latent's scale (a gauge)")
     p.add_argument("--freeze-transition-steps", type=int, default=0,
                    help="hold the transition fixed for this many first steps, so the observation map forms first")
+    p.add_argument("--temper-steps", type=int, default=0,
+                   help="deterministic annealing: the likelihood's weight rises from --temper-start to 1 over this many steps")
+    p.add_argument("--temper-start", type=float, default=0.1)
+    p.add_argument("--wide-prior-std", type=float, default=0.0,
+                   help="with --fix-prior: hold p(s_1) at N(0, this) for the first --wide-prior-steps, then N(0, 5)")
+    p.add_argument("--wide-prior-steps", type=int, default=0)
+    p.add_argument("--net-input-scale", type=float, default=1.0, help="ModelConfig.net_input_scale (1: the raw latent, as in the first runs)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="also write the result as JSON here")
+    p.add_argument("--save-model", default=None, help="also save the fitted model's state_dict here (torch.save)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     data = collect_random(args.episodes, seed=args.seed)
     obs, act, rew = data_tensors(data)
-    model = DelipModel(ModelConfig(latent_dim=1))
+    # the settings of the runs in the README: zero offsets unless --init, a learned prior unless
+    # --fix-prior, one clamp value for every part
+    model = DelipModel(ModelConfig(latent_dim=1, init_action_offset=0.0, learn_prior=True, clamp_transition_log_var=None, net_input_scale=args.net_input_scale))
     model.set_variance_clamp(not args.no_clamp)
     if args.init == "random":
         with torch.no_grad():
@@ -101,7 +143,11 @@ def main(argv=None) -> int:
     t0, step, N, T = time.perf_counter(), 0, data.n_episodes, data.n_steps
     while time.perf_counter() - t0 < args.budget_s:
         idx = torch.randint(0, N, (100,))
-        loss = -grid_filter(model, grid, obs[idx], act[idx], rew[idx])[0].sum() / (100 * T)
+        if args.wide_prior_std and args.fix_prior:
+            std = args.wide_prior_std if step < args.wide_prior_steps else model.config.init_prior_std
+            model.prior_log_var.data.fill_(2 * np.log(std))
+        beta = 1.0 if step >= args.temper_steps else args.temper_start + (1 - args.temper_start) * step / args.temper_steps
+        loss = -grid_filter(model, grid, obs[idx], act[idx], rew[idx], temperature=beta)[0].sum() / (100 * T)
         opt.zero_grad()
         loss.backward()
         if step < args.freeze_transition_steps:
@@ -126,9 +172,12 @@ def main(argv=None) -> int:
         "seed": args.seed, "version": __version__, "config": vars(args), "steps": step,
         "heldout_log_likelihood_per_step": float(ll.mean() / T), "A": model.transition.A.item(),
         "offsets_left_right_open": model.transition.offset.detach().view(-1).tolist(),
+        "true_signals_log_likelihood_per_step": true_signals_log_likelihood(held, grid),
         "r2_position_on_latent": al.r2, **doors, "seconds": time.perf_counter() - t0,
     }
     print(json.dumps(result, indent=2))
+    if args.save_model:
+        torch.save(model.state_dict(), args.save_model)
     if args.out:
         from delip_pyro.io import atomic_write_json
 

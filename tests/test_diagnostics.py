@@ -41,6 +41,17 @@ def test_affine_alignment_recovers_an_affine_latent():
     assert align(noise, pos, "affine").r2 < 0.05
 
 
+def test_affine_alignment_is_not_shrunk_by_an_unsure_posterior_mean():
+    # a calibrated posterior mean (x | s ~ N(s, 3^2)) is shrunk towards the prior relative to x;
+    # the alignment must still put latent 10 at position 10, not regress the slope towards 0
+    rng = np.random.default_rng(2)
+    s = rng.normal(0.0, 6.0, size=(50, 40))
+    x = s + rng.normal(0.0, 3.0, size=s.shape)
+    al = align(s[..., None], x, "affine")
+    np.testing.assert_allclose(al.to_latent(np.array([0.0, 10.0]))[:, 0], [0.0, 10.0], atol=0.3)
+    assert 0.7 < al.r2 < 0.85
+
+
 def test_isotonic_alignment_inverts_a_monotone_latent():
     rng = np.random.default_rng(1)
     pos = rng.uniform(-15, 15, size=(40, 25))

@@ -50,7 +50,7 @@ def test_reward_site_switches_off(batch):
 @pytest.mark.parametrize("clamp_mode", ["fix", "floor"])
 def test_plain_torch_view_equals_pyro_view_with_and_without_clamp(batch, clamp_mode):
     obs, act, rew = batch
-    model, _ = build(ModelConfig(latent_dim=2, clamp_mode=clamp_mode), GuideConfig())
+    model, _ = build(ModelConfig(latent_dim=2, clamp_mode=clamp_mode, clamp_transition_log_var=-4.0), GuideConfig())
     with torch.no_grad():
         model.observation[-1].weight[3:] = 0.0
         model.observation[-1].bias[3:] = -5.0  # a variance well below the clamp
@@ -69,7 +69,7 @@ def test_plain_torch_view_equals_pyro_view_with_and_without_clamp(batch, clamp_m
         assert torch.allclose(tr.nodes["reward"]["fn"].base_dist.loc[:, 1], r_loc, atol=1e-6)
         clamp_std = math.exp(-1.5)
         if on and clamp_mode == "fix":
-            assert torch.allclose(o_scale, torch.full_like(o_scale, clamp_std)) and torch.allclose(scale, torch.full_like(scale, clamp_std))
+            assert torch.allclose(o_scale, torch.full_like(o_scale, clamp_std)) and torch.allclose(scale, torch.full_like(scale, math.exp(-2.0)))
         elif on:
             assert (o_scale >= clamp_std - 1e-6).all()
         else:
@@ -154,3 +154,42 @@ def test_simulate_follows_the_transition_and_the_actions():
     expected = torch.tensor([[1.0] * 9, [-1.0] * 5 + [0.0] * 4])
     assert torch.allclose(steps, expected, atol=0.1)
     assert model.simulate(act, with_rewards=False)[2] is None
+
+
+def test_transition_clamp_value_applies_to_the_transition_and_the_guide_steps_only(batch):
+    obs, act, rew = batch
+    model, guide = build(ModelConfig(latent_dim=1, clamp_transition_log_var=-5.0), GuideConfig())
+    model.set_variance_clamp(True)
+    guide.set_variance_clamp(True)
+    s, a = torch.zeros(3, 1), torch.tensor([0, 1, 2])
+    assert torch.allclose(model.transition_params(s, a)[1], torch.full((3, 1), math.exp(-2.5)))
+    assert torch.allclose(model.observation_params(s)[1], torch.full((3, 3), math.exp(-1.5)))
+    pre = sum(guide.features(obs, act, rew))
+    inc = guide._increments(pre)
+    assert torch.allclose(inc.scales[:, 1:], torch.tensor(math.exp(-2.5)))  # the steps
+    assert torch.allclose(inc.scales[:, 0], torch.tensor(math.exp(-1.5)))  # the start
+
+
+def test_likelihood_scale_weighs_the_observation_and_reward_sites(batch):
+    obs, act, rew = batch
+    model, _ = build(ModelConfig(latent_dim=1), GuideConfig())
+    torch.manual_seed(0)
+    full = poutine.trace(model.model).get_trace(obs, act, rew)
+    half = poutine.trace(poutine.replay(model.model, trace=full)).get_trace(obs, act, rew, likelihood_scale=0.5)
+    full.compute_log_prob()
+    half.compute_log_prob()
+    for site in ("obs", "reward"):
+        assert torch.allclose(half.nodes[site]["log_prob_sum"], 0.5 * full.nodes[site]["log_prob_sum"])
+    assert torch.equal(half.nodes["s_2"]["log_prob_sum"], full.nodes["s_2"]["log_prob_sum"])
+
+
+def test_net_input_scale_and_checkpoints_from_before_it():
+    model, _ = build(ModelConfig(latent_dim=1, net_input_scale=5.0), GuideConfig())
+    raw, _ = build(ModelConfig(latent_dim=1, net_input_scale=1.0), GuideConfig())
+    raw.load_state_dict(model.state_dict())
+    s = torch.tensor([[10.0]])
+    assert torch.equal(model.observation_params(s)[0], raw.observation_params(s / 5.0)[0])
+    legacy = {k: v for k, v in ModelConfig().to_dict().items() if k != "net_input_scale"}
+    assert ModelConfig.from_saved(legacy).net_input_scale == 1.0
+    with pytest.raises(ValueError, match="net_input_scale"):
+        ModelConfig(net_input_scale=0.0)

@@ -118,6 +118,8 @@ def test_jit_elbo_trains(data, tmp_path):
     tr = _trainer(data, tmp_path / "m.pt", max_epochs=1, elbo="jit", guide_objective="elbo")
     out = tr.run()
     assert math.isfinite(out["heldout_elbo_per_step"])
+    out = tr.run(max_epochs=2)  # a second run re-traces: its param store was cleared
+    assert out["epochs"] == 2 and math.isfinite(out["heldout_elbo_per_step"])
 
 
 def test_wake_sleep_trains_the_model_by_the_elbo_and_the_guide_by_the_sleep_term(data, tmp_path):
@@ -135,7 +137,7 @@ def test_wake_sleep_trains_the_model_by_the_elbo_and_the_guide_by_the_sleep_term
     tr.sleep_loss = lambda act, n_total: torch.zeros(())
     g0 = [p.detach().clone() for p in tr.guide.parameters()]
     m0 = [p.detach().clone() for p in tr.model.parameters()]
-    tr.svi.step(obs, act, torch.arange(10), torch.tensor(1.0), rew, n_total=n)
+    tr.svi.step(obs, act, torch.arange(10), torch.tensor(1.0), torch.tensor(1.0), rew, n_total=n)
     assert all(torch.equal(a, p) for a, p in zip(g0, tr.guide.parameters()))
     assert any(not torch.equal(a, p) for a, p in zip(m0, tr.model.parameters()))
 
@@ -151,3 +153,30 @@ def test_max_steps_stops_at_the_first_epoch_end_past_it(data, tmp_path):
     tr = _trainer(data, tmp_path / "m.pt", max_epochs=50, max_steps=9)  # 45 training episodes, batch 10: 5 steps per epoch
     out = tr.run()
     assert out["steps"] == 10 and out["epochs"] == 2 and "max_steps" in out["stop_reason"]
+
+
+def test_freeze_transition_holds_it_for_the_first_epochs_only(data, tmp_path):
+    tr = Trainer(
+        data, tmp_path / "m.pt", seed=4, model_config=ModelConfig(hidden_dim=32, init_action_offset=1.0),
+        guide_config=GuideConfig(combiner_hidden=16), config=TrainConfig(**SMALL, max_epochs=2, freeze_transition_epochs=2), progress=False,
+    )
+    t0 = {n: p.detach().clone() for n, p in tr.model.transition.named_parameters()}
+    o0 = [p.detach().clone() for p in tr.model.observation.parameters()]
+    tr.run()
+    assert all(torch.equal(t0[n], p) for n, p in tr.model.transition.named_parameters())
+    assert any(not torch.equal(a, p) for a, p in zip(o0, tr.model.observation.parameters()))
+    tr.run(max_epochs=3)  # the third epoch trains it
+    assert not torch.equal(t0["offset"], tr.model.transition.offset)
+    with pytest.raises(ValueError, match="freeze_transition_epochs"):
+        TrainConfig(freeze_transition_epochs=-1)
+
+
+def test_a_fixed_prior_stays_put_and_tempering_is_logged(data, tmp_path):
+    tr = Trainer(
+        data, tmp_path / "m.pt", seed=4, model_config=ModelConfig(hidden_dim=32, learn_prior=False),
+        guide_config=GuideConfig(combiner_hidden=16), config=TrainConfig(**SMALL, max_epochs=3, temper_epochs=2, temper_start=0.2), progress=False,
+    )
+    loc, log_var = tr.model.prior_loc.detach().clone(), tr.model.prior_log_var.detach().clone()
+    tr.run()
+    assert torch.equal(loc, tr.model.prior_loc) and torch.equal(log_var, tr.model.prior_log_var)
+    assert [round(h["likelihood_scale"], 6) for h in tr.history] == [0.2, 0.6, 1.0]
