@@ -9,6 +9,7 @@ by ``model(...)``, so a planner can load and query a fitted model (:func:`load_m
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -274,10 +275,14 @@ class DelipModel(nn.Module):
     def _register(self) -> None:
         import pyro
 
-        if self.train_reward_only:
-            pyro.module("delip_reward", self.reward)
-        else:
-            pyro.module("delip_model", self)
+        with warnings.catch_warnings():
+            # parameters held fixed (requires_grad False: a fixed prior, a frozen transition) stay
+            # out of the param store, as intended; Pyro warns about each of them
+            warnings.filterwarnings("ignore", message=".*was not registered in the param store")
+            if self.train_reward_only:
+                pyro.module("delip_reward", self.reward)
+            else:
+                pyro.module("delip_model", self)
 
 
 def load_model(path, device="cpu") -> DelipModel:

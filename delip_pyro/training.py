@@ -13,7 +13,6 @@ import contextlib
 import json
 import math
 import time
-import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -426,8 +425,6 @@ class Trainer:
         self.stop_reason = None
         # this run's modules own the parameter names (the optimizer keeps its state per tensor)
         pyro.clear_param_store()
-        # frozen parameters (requires_grad False) are left out of the param store, as intended
-        warnings.filterwarnings("ignore", message=".*was not registered in the param store")
         if c.elbo == "jit":  # a compiled loss holds the names of the param store it was traced with
             self.svi = self._make_svi()
         try:

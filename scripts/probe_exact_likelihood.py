@@ -48,8 +48,15 @@ def grid_filter(model: DelipModel, grid: torch.Tensor, obs, act, rew=None, tempe
         r_loc, r_scale = model.reward_params(g.repeat(N_ACTIONS, 1), torch.arange(N_ACTIONS).repeat_interleave(G))
         r_loc, r_scale = r_loc.view(N_ACTIONS, G), r_scale.view(N_ACTIONS, G)
         log_e = log_e + torch.distributions.Normal(r_loc[act], r_scale[act]).log_prob(rew[..., None])
-    log_e = temperature * log_e
+    return forward(log_p0, P, temperature * log_e, act, grid)
+
+
+def forward(log_p0: torch.Tensor, P: torch.Tensor, log_e: torch.Tensor, act: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The forward algorithm on a grid: initial ``log_p0 [G]``, transition matrices ``P [A, G, G]``,
+    emission log-densities ``log_e [B, T, G]``, actions ``act [B, T]`` -> ``(log p [B], filtering
+    means [B, T])``."""
     B, T = act.shape
+    G = len(grid)
     la = log_p0 + log_e[:, 0]
     total, means, alpha = torch.zeros(B), [], None
     for t in range(T):
@@ -82,15 +89,7 @@ def true_signals_log_likelihood(data, grid: torch.Tensor, log_var: float = -3.0)
     r_mean = torch.as_tensor(np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(N_ACTIONS)]), dtype=torch.float32)
     log_e = torch.distributions.Normal(o_mean, sd).log_prob(obs[:, :, None, :]).sum(-1)
     log_e = log_e + torch.distributions.Normal(r_mean[act], sd).log_prob(rew[..., None])
-    B, T = act.shape
-    la, total, alpha = log_p0 + log_e[:, 0], torch.zeros(B), None
-    for t in range(T):
-        if alpha is not None:
-            pred = torch.einsum("bi,kij->kbj", alpha, P).gather(0, act[:, t - 1].view(1, -1, 1).expand(1, B, len(grid)))[0]
-            la = torch.log(pred.clamp_min(1e-30)) + log_e[:, t]
-        c = torch.logsumexp(la, -1, keepdim=True)
-        total, alpha = total + c[:, 0], torch.exp(la - c)
-    return float(total.mean() / T)
+    return float(forward(log_p0, P, log_e, act, grid)[0].mean() / act.shape[1])
 
 
 def main(argv=None) -> int:
