@@ -99,6 +99,12 @@ class DelipGuide(nn.Module):
         prev[:, 1:, :N_ACTIONS] = a1[:, :-1]
         return self.in_summary(summary), self.in_action(prev)
 
+    def _pre_activations(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None) -> torch.Tensor:
+        """The combiner's input without ``s_{t-1}`` ``[B, T, H]``: summary and previous action
+        (rewards are read only if this guide reads them)."""
+        summary, act = self.features(observations, actions, rewards if self.config.reward_input else None)
+        return summary + act
+
     def _mixture_params(self, hid: torch.Tensor, start: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``hid [..., H]`` -> ``(delta [..., K, D], scales [..., K, D], logits [..., K])``; ``start``:
         the head of ``q(s_1)``."""
@@ -148,8 +154,7 @@ class DelipGuide(nn.Module):
         if register:
             pyro.module("delip_guide", self)
         B, T = actions.shape
-        summary, act = self.features(observations, actions, rewards if self.config.reward_input else None)
-        pre = summary + act
+        pre = self._pre_activations(observations, actions, rewards)
         s = self.s0.expand(B, -1)
         states = []
         with pyro.plate("trajectories", n_total or B, subsample=index if index is not None else torch.arange(B)):
@@ -170,8 +175,7 @@ class DelipGuide(nn.Module):
     def log_prob(self, states: torch.Tensor, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None = None) -> torch.Tensor:
         """``log q(s_{1:T} | o, r, a)`` of given states ``[B, T, D]``: ``[B]``, differentiable in the
         guide's parameters (the sleep phase maximises it on trajectories simulated by the model)."""
-        summary, act = self.features(observations, actions, rewards if self.config.reward_input else None)
-        pre = summary + act
+        pre = self._pre_activations(observations, actions, rewards)
         B, T, _ = states.shape
         prev = torch.cat([self.s0.expand(B, 1, -1), states[:, :-1]], dim=1)
         if self.config.combiner == "residual":
@@ -183,8 +187,7 @@ class DelipGuide(nn.Module):
         """States ``[B, T, D]`` drawn from the guide (or, with ``mean``, each step's mixture mean
         given the previous mean), in plain torch."""
         B, T = actions.shape
-        summary, act = self.features(observations, actions, rewards if self.config.reward_input else None)
-        pre = summary + act
+        pre = self._pre_activations(observations, actions, rewards)
         if self.config.combiner == "residual":
             return self._residual_trajectory(pre, sample=not mean)[0]
         s = self.s0.expand(B, -1)

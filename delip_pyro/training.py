@@ -330,16 +330,12 @@ class Trainer:
         return torch.jit.optimized_execution(False)
 
     def _annealing(self, epoch: int) -> float:
-        c = self.config
-        if c.annealing_epochs == 0:
-            return 1.0
-        return min(1.0, c.min_annealing + (1.0 - c.min_annealing) * epoch / c.annealing_epochs)
+        return _ramp(epoch, self.config.min_annealing, self.config.annealing_epochs)
 
     def _temper(self, epoch: int) -> float:
-        c = self.config
-        if c.temper_epochs == 0 or c.mode == "rewards-only":
+        if self.config.mode == "rewards-only":
             return 1.0
-        return min(1.0, c.temper_start + (1.0 - c.temper_start) * epoch / c.temper_epochs)
+        return _ramp(epoch, self.config.temper_start, self.config.temper_epochs)
 
     def _set_clamp(self, epoch: int) -> None:
         on = epoch < self.config.clamp_epochs
@@ -508,6 +504,14 @@ class Trainer:
             "seconds_per_step": self.elapsed_s / max(1, self.step),
             "checkpoint": str(self.out),
         }
+
+
+def _ramp(epoch: int, start: float, epochs: int) -> float:
+    """A schedule factor rising linearly from ``start`` at epoch 0 to 1 at ``epochs`` (1 throughout
+    if ``epochs`` is 0): KL annealing and deterministic annealing."""
+    if epochs == 0:
+        return 1.0
+    return min(1.0, start + (1.0 - start) * epoch / epochs)
 
 
 def sleep_term(model: DelipModel, guide: DelipGuide, actions: torch.Tensor, with_rewards: bool = True) -> torch.Tensor:

@@ -73,7 +73,7 @@ def forward(log_p0: torch.Tensor, P: torch.Tensor, log_e: torch.Tensor, act: tor
 @torch.no_grad()
 def true_signals_log_likelihood(data, grid: torch.Tensor, log_var: float = -3.0) -> float:
     """The reference for the fit: exact ``log p(o, r | a)`` per step of the task's own signals and
-    rewards (latent = position, prior N(0, 5), linear moves -1 / +1 / 0 without the walls' clipping),
+    rewards (latent = position, the task's start distribution, linear moves -step / +step / 0 without the walls' clipping),
     every standard deviation at the clamp's ``exp(log_var / 2)``: the best the model class can do."""
     from delip_pyro.envs import DoorsPOMDP
 
@@ -84,7 +84,7 @@ def true_signals_log_likelihood(data, grid: torch.Tensor, log_var: float = -3.0)
     x = np.clip(grid.numpy(), env.x_min, env.x_max)
     log_p0 = torch.log_softmax(torch.distributions.Normal(env.init_mean, env.init_std).log_prob(grid), 0)
     scale = (sd**2 + (h / 2) ** 2) ** 0.5
-    P = torch.stack([torch.softmax(torch.distributions.Normal(grid[:, None] + d, scale).log_prob(grid[None, :]), 1) for d in (-1.0, 1.0, 0.0)])
+    P = torch.stack([torch.softmax(torch.distributions.Normal(grid[:, None] + d, scale).log_prob(grid[None, :]), 1) for d in (-env.step_size, env.step_size, 0.0)])
     o_mean = torch.as_tensor(pomdp.signal_means(x), dtype=torch.float32)
     r_mean = torch.as_tensor(np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(N_ACTIONS)]), dtype=torch.float32)
     log_e = torch.distributions.Normal(o_mean, sd).log_prob(obs[:, :, None, :]).sum(-1)

@@ -161,12 +161,21 @@ def _reward_free(seed: int, config: ExperimentConfig):
 
 
 def pretrain_delip(config: ExperimentConfig, path: Path, seed: int) -> None:
-    from ..training import TrainConfig, Trainer
+    from ..training import Trainer
 
     path.mkdir(parents=True, exist_ok=True)
-    tc = TrainConfig(mode="pretrain", max_epochs=config.delip_max_epochs, max_steps=config.delip_pretrain_max_steps,
-                     time_budget_s=config.delip_pretrain_time_budget_s)
+    tc = _delip_train_config(config, "pretrain")
     Trainer(_reward_free(seed, config), path / "model.pt", seed, config=tc, progress=False, force=True).run()
+
+
+def _delip_train_config(config: ExperimentConfig, mode: str):
+    """The ``TrainConfig`` of a DELIP training run of the experiment (pretraining has its own limits)."""
+    from ..training import TrainConfig
+
+    pre = mode == "pretrain"
+    return TrainConfig(mode=mode, max_epochs=config.delip_max_epochs,
+                       max_steps=config.delip_pretrain_max_steps if pre else config.delip_max_steps,
+                       time_budget_s=config.delip_pretrain_time_budget_s if pre else config.delip_time_budget_s)
 
 
 def pretrain_drqn(config: ExperimentConfig, path: Path, seed: int) -> None:
@@ -182,21 +191,19 @@ def pretrain_drqn(config: ExperimentConfig, path: Path, seed: int) -> None:
 # --- the methods ------------------------------------------------------------------------------
 def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:
     from ..agents import DELIPAgent
-    from ..training import TrainConfig, Trainer, load_model
+    from ..training import Trainer, load_model
 
     workdir.mkdir(parents=True, exist_ok=True)
     data = training_data(cell, config)
     t0 = time.perf_counter()
     ckpt = workdir / "model.pt"
     if cell.variant == "full-env":
-        tc = TrainConfig(mode="full", max_epochs=config.delip_max_epochs, max_steps=config.delip_max_steps,
-                         time_budget_s=config.delip_time_budget_s)
-        Trainer(data, ckpt, cell.seed, config=tc, progress=False, force=True).run()
+        mode, pretrained = "full", None
     else:
         (pre,) = deps.values()
-        tc = TrainConfig(mode="rewards-only", max_epochs=config.delip_max_epochs, max_steps=config.delip_max_steps,
-                         time_budget_s=config.delip_time_budget_s)
-        Trainer(data, ckpt, cell.seed, config=tc, pretrained=pre / "model.pt", progress=False, force=True).run()
+        mode, pretrained = "rewards-only", pre / "model.pt"
+    tc = _delip_train_config(config, mode)
+    Trainer(data, ckpt, cell.seed, config=tc, pretrained=pretrained, progress=False, force=True).run()
     train_seconds = time.perf_counter() - t0
     pomcp, filt = _planning_configs(config)
     agent = DELIPAgent(load_model(ckpt), pomcp, filt, seed=cell.seed)
