@@ -24,6 +24,7 @@ import torch
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
 from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, align, count_doors
+from delip_pyro.grid_hmm import forward, move_matrices
 from delip_pyro.model import N_ACTIONS, DelipModel, ModelConfig
 from delip_pyro.training import data_tensors
 
@@ -48,26 +49,8 @@ def grid_filter(model: DelipModel, grid: torch.Tensor, obs, act, rew=None, tempe
         r_loc, r_scale = model.reward_params(g.repeat(N_ACTIONS, 1), torch.arange(N_ACTIONS).repeat_interleave(G))
         r_loc, r_scale = r_loc.view(N_ACTIONS, G), r_scale.view(N_ACTIONS, G)
         log_e = log_e + torch.distributions.Normal(r_loc[act], r_scale[act]).log_prob(rew[..., None])
-    return forward(log_p0, P, temperature * log_e, act, grid)
-
-
-def forward(log_p0: torch.Tensor, P: torch.Tensor, log_e: torch.Tensor, act: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The forward algorithm on a grid: initial ``log_p0 [G]``, transition matrices ``P [A, G, G]``,
-    emission log-densities ``log_e [B, T, G]``, actions ``act [B, T]`` -> ``(log p [B], filtering
-    means [B, T])``."""
-    B, T = act.shape
-    G = len(grid)
-    la = log_p0 + log_e[:, 0]
-    total, means, alpha = torch.zeros(B), [], None
-    for t in range(T):
-        if alpha is not None:  # predict through the transition of the previous action, then weigh
-            pred = torch.einsum("bi,kij->kbj", alpha, P).gather(0, act[:, t - 1].view(1, -1, 1).expand(1, B, G))[0]
-            la = torch.log(pred.clamp_min(1e-30)) + log_e[:, t]
-        c = torch.logsumexp(la, -1, keepdim=True)
-        total = total + c[:, 0]
-        alpha = torch.exp(la - c)
-        means.append(alpha @ grid)
-    return total, torch.stack(means, 1)
+    total, alpha = forward(log_p0, P, temperature * log_e, act)
+    return total, alpha @ grid
 
 
 @torch.no_grad()
@@ -84,12 +67,12 @@ def true_signals_log_likelihood(data, grid: torch.Tensor, log_var: float = -3.0)
     x = np.clip(grid.numpy(), env.x_min, env.x_max)
     log_p0 = torch.log_softmax(torch.distributions.Normal(env.init_mean, env.init_std).log_prob(grid), 0)
     scale = (sd**2 + (h / 2) ** 2) ** 0.5
-    P = torch.stack([torch.softmax(torch.distributions.Normal(grid[:, None] + d, scale).log_prob(grid[None, :]), 1) for d in (-env.step_size, env.step_size, 0.0)])
+    P = move_matrices(grid, (-env.step_size, env.step_size, 0.0), scale)
     o_mean = torch.as_tensor(pomdp.signal_means(x), dtype=torch.float32)
     r_mean = torch.as_tensor(np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(N_ACTIONS)]), dtype=torch.float32)
     log_e = torch.distributions.Normal(o_mean, sd).log_prob(obs[:, :, None, :]).sum(-1)
     log_e = log_e + torch.distributions.Normal(r_mean[act], sd).log_prob(rew[..., None])
-    return float(forward(log_p0, P, log_e, act, grid)[0].mean() / act.shape[1])
+    return float(forward(log_p0, P, log_e, act)[0].mean() / act.shape[1])
 
 
 def main(argv=None) -> int:
