@@ -118,11 +118,9 @@ def align(states: np.ndarray, positions: np.ndarray, method: str = "affine") -> 
     return Alignment("isotonic", r2, sc[0].tolist(), sc[1].tolist(), knots_x=kx[order], knots_s=ks[order], position_coef=coef.tolist())
 
 
-def count_doors(x: np.ndarray, door_signal: np.ndarray, doors, threshold=0.5, tolerance=1.0, max_width=3.0) -> dict:
-    """Doors predicted at the right place: each "on" region (signal > threshold) narrower than
-    ``max_width`` whose centre lies within ``tolerance`` of a true door matches that door; each region
-    matches at most one door."""
-    on = door_signal > threshold
+def on_regions(x: np.ndarray, signal: np.ndarray, threshold=0.5) -> list[tuple[float, float]]:
+    """The ``(first, last)`` points ``x`` of each run of ``signal > threshold`` along the grid ``x``."""
+    on = signal > threshold
     regions = []
     i = 0
     while i < len(x):
@@ -134,6 +132,14 @@ def count_doors(x: np.ndarray, door_signal: np.ndarray, doors, threshold=0.5, to
             i = j + 1
         else:
             i += 1
+    return regions
+
+
+def count_doors(x: np.ndarray, door_signal: np.ndarray, doors, threshold=0.5, tolerance=1.0, max_width=3.0) -> dict:
+    """Doors predicted at the right place: each "on" region (signal > threshold) narrower than
+    ``max_width`` whose centre lies within ``tolerance`` of a true door matches that door; each region
+    matches at most one door."""
+    regions = on_regions(x, door_signal, threshold)
     found, used = [], set()
     for d in doors:
         for k, (a, b) in enumerate(regions):

@@ -9,6 +9,11 @@ from __future__ import annotations
 import torch
 
 
+def resolvable_scale(grid: torch.Tensor, scale):
+    """A Gaussian's ``scale`` widened by half a grid cell: a narrower one cannot be represented on ``grid``."""
+    return (scale**2 + (float(grid[1] - grid[0]) / 2) ** 2) ** 0.5
+
+
 def move_matrices(grid: torch.Tensor, moves, scale: float, clip: float | None = None) -> torch.Tensor:
     """Row-normalised Gaussian moves ``s' ~ N(clip(s + move_a), scale)`` on ``grid [G]``, one per
     action: ``[A, G, G]``. ``clip`` bounds the mean to ``[-clip, clip]`` (walls); None: linear moves."""

@@ -24,7 +24,7 @@ import torch
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
 from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, align, count_doors
-from delip_pyro.grid_hmm import forward, move_matrices
+from delip_pyro.grid_hmm import forward, move_matrices, resolvable_scale
 from delip_pyro.model import N_ACTIONS, DelipModel, ModelConfig
 from delip_pyro.training import data_tensors
 
@@ -33,14 +33,14 @@ def grid_filter(model: DelipModel, grid: torch.Tensor, obs, act, rew=None, tempe
     """Exact ``log p(o, r | a)`` per trajectory ``[B]`` and filtering means ``[B, T]`` of a 1-D model
     on ``grid [G]``; ``obs [B, T, 3]``, ``act [B, T]``, ``rew [B, T]`` or None. ``temperature`` < 1
     weighs the observations and rewards by it (deterministic annealing: a flatter posterior)."""
-    G, h = len(grid), float(grid[1] - grid[0])
+    G = len(grid)
     g = grid[:, None]
     loc0, scale0 = model.prior_params()
     log_p0 = torch.log_softmax(torch.distributions.Normal(loc0, scale0).log_prob(g).sum(-1), 0)
     mats = []
     for a in range(N_ACTIONS):
         loc, scale = model.transition_params(g, torch.full((G,), a))
-        scale = torch.sqrt(scale**2 + (h / 2) ** 2)  # a transition narrower than a cell cannot be represented
+        scale = resolvable_scale(grid, scale)
         mats.append(torch.softmax(torch.distributions.Normal(loc, scale).log_prob(grid[None, :]), dim=1))
     P = torch.stack(mats)  # [A, G, G]
     o_loc, o_scale = model.observation_params(g)
@@ -63,10 +63,9 @@ def true_signals_log_likelihood(data, grid: torch.Tensor, log_var: float = -3.0)
     pomdp, env = DoorsPOMDP(data.env_config), data.env_config
     obs, act, rew = data_tensors(data)
     sd = float(np.exp(0.5 * log_var))
-    h = float(grid[1] - grid[0])
     x = np.clip(grid.numpy(), env.x_min, env.x_max)
     log_p0 = torch.log_softmax(torch.distributions.Normal(env.init_mean, env.init_std).log_prob(grid), 0)
-    scale = (sd**2 + (h / 2) ** 2) ** 0.5
+    scale = resolvable_scale(grid, sd)
     P = move_matrices(grid, (-env.step_size, env.step_size, 0.0), scale)
     o_mean = torch.as_tensor(pomdp.signal_means(x), dtype=torch.float32)
     r_mean = torch.as_tensor(np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(N_ACTIONS)]), dtype=torch.float32)

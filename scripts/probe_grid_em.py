@@ -33,9 +33,9 @@ import torch
 
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
-from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, align, count_doors
+from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, align, count_doors, on_regions
 from delip_pyro.envs import DoorsPOMDP
-from delip_pyro.grid_hmm import move_matrices, smooth
+from delip_pyro.grid_hmm import move_matrices, resolvable_scale, smooth
 from delip_pyro.training import data_tensors
 
 
@@ -67,22 +67,7 @@ def blur(grid: torch.Tensor, values: torch.Tensor, width: float) -> torch.Tensor
 
 def door_regions(grid: np.ndarray, signal: np.ndarray, threshold: float = 0.5) -> list:
     """Centres of the grid's runs with ``signal > threshold``."""
-    on, out, i = signal > threshold, [], 0
-    while i < len(grid):
-        if on[i]:
-            j = i
-            while j < len(grid) and on[j]:
-                j += 1
-            out.append(round(float(grid[i:j].mean()), 2))
-            i = j
-        else:
-            i += 1
-    return out
-
-
-def move_scale(grid: torch.Tensor, sd: float) -> float:
-    """The moves' spread on the grid: ``sd`` widened by half a cell, which a narrower move cannot resolve."""
-    return (sd**2 + (float(grid[1] - grid[0]) / 2) ** 2) ** 0.5
+    return [round(0.5 * (a + b), 2) for a, b in on_regions(grid, signal, threshold)]
 
 
 def move_sd(args) -> float:
@@ -177,7 +162,7 @@ def fit_em(args, obs, act, rew, grid, log_p0, prior_o, prior_r, start_maps, true
         r_map = prior_r + args.init_noise * torch.randn(G, len(moves), dtype=dtype)
     if args.learn_moves:
         moves = tuple((args.init_moves_std * torch.randn(len(moves), dtype=dtype)).tolist())
-    P = move_matrices(grid, moves, move_scale(grid, move_sd(args)), args.clip)
+    P = move_matrices(grid, moves, resolvable_scale(grid, move_sd(args)), args.clip)
     anchored = ((obs[..., 0] > 0.5) | (obs[..., 1] > 0.5)).any(1)
     history = []
     for it in range(args.iters):
@@ -193,7 +178,7 @@ def fit_em(args, obs, act, rew, grid, log_p0, prior_o, prior_r, start_maps, true
             # a Gaussian shift's M-step: the mean expected displacement E[s_t+1] - E[s_t] of each action
             step = (gamma @ grid).diff(dim=1)
             moves = tuple(float(step[a[:, :-1] == k].mean()) if bool((a[:, :-1] == k).any()) else moves[k] for k in range(len(moves)))
-            P = move_matrices(grid, moves, move_scale(grid, move_sd(args)), args.clip)
+            P = move_matrices(grid, moves, resolvable_scale(grid, move_sd(args)), args.clip)
         width = args.smooth_start * (1 - it / args.smooth_iters) if args.smooth_iters > 0 else 0.0
         o_map, r_map = blur(grid, o_map, width), blur(grid, r_map, width)
         history.append(float(ll.mean() / act.shape[1]))
@@ -270,7 +255,7 @@ def main(argv=None) -> int:
     held = collect_random(args.heldout_episodes, seed=HELDOUT_SEED_OFFSET + args.seed)
     ho, ha, hr = (v.to(dtype) if v.is_floating_point() else v for v in data_tensors(held))
     ll_fit, gamma = smooth(log_p0, P, emission_log_density(ho, ha, hr, o_map, r_map, sd), ha)
-    P_true = move_matrices(grid, true_moves, move_scale(grid, move_sd(args)), args.clip)
+    P_true = move_matrices(grid, true_moves, resolvable_scale(grid, move_sd(args)), args.clip)
     ll_true, _ = smooth(log_p0, P_true, emission_log_density(ho, ha, hr, true_o, true_r, sd), ha)
     T = ha.shape[1]
     al = align((gamma @ grid).numpy()[..., None], held.positions)
