@@ -135,6 +135,15 @@ def on_regions(x: np.ndarray, signal: np.ndarray, threshold=0.5) -> list[tuple[f
     return regions
 
 
+def goal_reward_peaks(x: np.ndarray, open_reward: np.ndarray, env: DoorsConfig) -> tuple[float, float]:
+    """The predicted reward for "open" along ``x``: its peak in front of the goal door, and its
+    peak more than a unit beyond that window (a found goal reward: the first above the threshold,
+    the second below)."""
+    near = np.abs(x - env.goal_position) < env.door_halfwidth
+    far = np.abs(x - env.goal_position) >= env.door_halfwidth + 1.0
+    return float(open_reward[near].max()), float(open_reward[far].max())
+
+
 def count_doors(x: np.ndarray, door_signal: np.ndarray, doors, threshold=0.5, tolerance=1.0, max_width=3.0) -> dict:
     """Doors predicted at the right place: each "on" region (signal > threshold) narrower than
     ``max_width`` whose centre lies within ``tolerance`` of a true door matches that door; each region
@@ -230,11 +239,7 @@ def evaluate_model(
     r_true = np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(3)], axis=1)
     doors = count_doors(x, o_pred[:, 2], env.doors, config.threshold, config.door_tolerance, config.max_door_width)
 
-    g = env.goal_position
-    near = np.abs(x - g) < env.door_halfwidth
-    far = np.abs(x - g) >= env.door_halfwidth + 1.0
-    goal_peak = float(r_pred[near, 2].max())
-    goal_elsewhere = float(r_pred[far, 2].max())
+    goal_peak, goal_elsewhere = goal_reward_peaks(x, r_pred[:, 2], env)
     wall_left = x - env.step_size < env.x_min
     wall_right = x + env.step_size > env.x_max
     has_r = data.has_rewards if use_rewards is None else (use_rewards and data.has_rewards)

@@ -33,7 +33,7 @@ import torch
 
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
-from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, align, count_doors, on_regions
+from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, align, count_doors, goal_reward_peaks, on_regions
 from delip_pyro.envs import DoorsPOMDP
 from delip_pyro.grid_hmm import move_matrices, resolvable_scale, smooth
 from delip_pyro.training import data_tensors
@@ -263,8 +263,7 @@ def main(argv=None) -> int:
     s = al.to_latent(x)[:, 0]
     door = np.interp(s, grid.numpy(), o_map[:, 2].numpy())
     goal = np.interp(s, grid.numpy(), r_map[:, 2].numpy())
-    g = env.goal_position
-    near, far = np.abs(x - g) < env.door_halfwidth, np.abs(x - g) >= env.door_halfwidth + 1.0
+    goal_peak, goal_elsewhere = goal_reward_peaks(x, goal, env)
     result = {
         "seed": args.seed, "version": __version__, "config": vars(args),
         "train_log_likelihood_per_step": history,
@@ -279,7 +278,7 @@ def main(argv=None) -> int:
         "right_wall_above": float(grid[o_map[:, 1] > 0.5].min()) if bool((o_map[:, 1] > 0.5).any()) else None,
         "alignment": {"r2_position_on_latent": al.r2, "slope": al.slope, "intercept": al.intercept},
         **count_doors(x, door, env.doors),
-        "goal_reward_found": bool(goal[near].max() > 0.5 and goal[far].max() < 0.5),
+        "goal_reward_found": bool(goal_peak > 0.5 and goal_elsewhere < 0.5),
         "seconds": time.perf_counter() - t0,
     }
     print(json.dumps({k: v for k, v in result.items() if k != "train_log_likelihood_per_step"}, indent=2))
