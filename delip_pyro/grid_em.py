@@ -1,0 +1,294 @@
+"""Baum-Welch on a 1-D latent grid with free per-cell maps, and the wall-anchored start it needs.
+
+The latent is a position on a grid, each action shifts it by a learned amount, and the observation
+and reward means are free per grid cell: exact inference, no network. From a flat start EM lands in
+a compressed world with doors missing (README, "Session 4"); rebuilding the maps by dead reckoning
+from the two landmark signals (the walls), once EM has found the moves, finds the task's world.
+:mod:`delip_pyro.initialization` uses the fit as the DELIP model's start; the probe
+``scripts/probe_grid_em.py`` explores it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable, Literal
+
+import torch
+
+from .grid_hmm import move_matrices, resolvable_scale, smooth
+
+
+class GridEMError(ValueError):
+    """The grid EM cannot run on these data or settings; the message says why."""
+
+
+@dataclass(frozen=True)
+class GridEMConfig:
+    """Settings of the grid EM. Defaults: the configuration that found all 4 doors and the goal
+    reward on 5 of 5 seeds (README, "Session 4"), with moves learned from data."""
+
+    grid_points: int = 81
+    half_width: float = 20.0  # the grid spans [-half_width, half_width]; its edges bound the latent
+    log_var: float = -3.0  # every emission's log-variance (the paper's clamp value)
+    move_log_var: float | None = None  # the moves' log-variance (None: log_var); the grid adds half a cell
+    clip: float | None = None  # clip the moves' mean at +-clip (walls); None: linear moves, as the model's
+    learn_moves: bool = True  # learn each action's shift (False: the moves passed in)
+    init_moves_std: float = 1.0  # std of the random initial shifts
+    freeze_moves: int = 10  # iterations before the shifts learn (the maps form first)
+    iters: int = 50
+    start: Literal["flat", "walls"] = "flat"  # flat: global means plus noise; walls: anchored at once
+    walls_at: int = 41  # rebuild the maps from the landmarks with iteration N's moves (1-based; 0: never)
+    init_noise: float = 0.05
+    smooth_start: float = 4.0  # blur width after the first M-step, falling to 0 (coarse to fine)
+    smooth_iters: int = 30
+    # the task-specific assumption of the anchored start: observation channels that each fire in one
+    # contiguous region at one end of the world (here "left wall" and "right wall"), in that order
+    landmarks: tuple[int, ...] = (0, 1)
+    landmark_threshold: float = 0.5
+    anchor_bin: float = 0.5  # resolution of the dead-reckoned frames
+    min_anchor_overlap: int = 50  # steps the two landmark frames must share to be placed
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.grid_points < 2:
+            problems.append(f"grid_points must be >= 2, got {self.grid_points}")
+        for name in ("half_width", "anchor_bin"):
+            if not getattr(self, name) > 0:
+                problems.append(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("iters",):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("walls_at", "freeze_moves", "smooth_iters", "min_anchor_overlap"):
+            if getattr(self, name) < 0:
+                problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.smooth_start < 0:
+            problems.append(f"smooth_start must be >= 0, got {self.smooth_start}")
+        if self.walls_at > self.iters:
+            problems.append(f"walls_at ({self.walls_at}) is past the last iteration (iters {self.iters}): the maps would never be anchored; lower it, or 0 for never")
+        if self.start not in ("flat", "walls"):
+            problems.append(f"start must be 'flat' or 'walls', got {self.start!r}")
+        if len(self.landmarks) != 2 or len(set(self.landmarks)) != 2:
+            problems.append(f"landmarks must name two different observation channels, got {self.landmarks}")
+        if problems:
+            raise GridEMError("; ".join(problems))
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["landmarks"] = list(self.landmarks)
+        return d
+
+    def grid(self, dtype=torch.float64) -> torch.Tensor:
+        """The latent grid ``[G]``."""
+        return torch.linspace(-self.half_width, self.half_width, self.grid_points, dtype=dtype)
+
+    def move_scale(self) -> float:
+        """The moves' standard deviation before the grid's widening."""
+        return math.exp(0.5 * (self.log_var if self.move_log_var is None else self.move_log_var))
+
+
+def emission_log_density(obs, act, rew, o_map, r_map, sd: float) -> torch.Tensor:
+    """``log p(o_t, r_t | s_t = cell)`` ``[B, T, G]`` for ``obs [B, T, K]``, per-cell signal means
+    ``o_map [G, K]`` and reward means ``r_map [G, A]`` (``rew=None``: observations only), every
+    standard deviation ``sd``. Expanded as a matrix product: a [B, T, G, K] array is the slow part."""
+    K = obs.shape[-1]
+    # sum_k (o_k - m_gk)^2 (+ (r - m_ga)^2) as one matrix product: [B, T, G, K] arrays are the slow part
+    feats, weights, n = [obs], [-2 * o_map], K
+    sq = (obs**2).sum(-1, keepdim=True) + (o_map**2).sum(-1)
+    if rew is not None:
+        onehot = torch.nn.functional.one_hot(act, r_map.shape[1]).to(obs.dtype)
+        feats += [onehot * rew[..., None], onehot]
+        weights += [-2 * r_map, r_map**2]
+        sq = sq + rew[..., None] ** 2
+        n += 1
+    sq = sq + torch.cat(feats, -1) @ torch.cat(weights, -1).T
+    return -0.5 * sq / sd**2 - n * (math.log(sd) + 0.5 * math.log(2 * math.pi))
+
+
+def m_step(gamma, obs, act, rew, prior_o, prior_r, n_actions: int, pseudo: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Posterior-weighted means per cell from ``gamma [B, T, G]``: ``(o_map [G, K], r_map [G, A]
+    or None)``; ``pseudo`` counts of the global means keep unvisited cells defined."""
+    w = gamma.sum((0, 1))
+    o_map = (torch.einsum("btg,btk->gk", gamma, obs) + pseudo * prior_o) / (w[:, None] + pseudo)
+    if rew is None:
+        return o_map, None
+    onehot = torch.nn.functional.one_hot(act, n_actions).to(gamma.dtype)
+    wa = torch.einsum("btg,bta->ga", gamma, onehot)
+    r_map = (torch.einsum("btg,bta,bt->ga", gamma, onehot, rew) + pseudo * prior_r) / (wa + pseudo)
+    return o_map, r_map
+
+
+def blur(grid: torch.Tensor, values: torch.Tensor | None, width: float) -> torch.Tensor | None:
+    """``values [G, K]`` smoothed along the grid by a normalised Gaussian kernel of ``width``."""
+    if values is None or width <= 0:
+        return values
+    k = torch.exp(-0.5 * ((grid[:, None] - grid[None, :]) / width) ** 2)
+    return (k / k.sum(1, keepdim=True)) @ values
+
+
+def _landmark_frames(obs, act, moves, config: GridEMConfig) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per landmark: each step's dead-reckoned offset from the episode's last sighting of it (or,
+    before the first sighting, back from that one) ``[B, T]``, and a mask of the steps so placed."""
+    B, T = act.shape
+    dtype = obs.dtype
+    disp = torch.cat([torch.zeros(B, 1, dtype=dtype), torch.as_tensor(moves, dtype=dtype)[act[:, :-1]].cumsum(1)], 1)
+    wall = obs[..., list(config.landmarks)] > config.landmark_threshold  # [B, T, 2]
+    any_wall = wall.any(-1)
+    t_idx = torch.arange(T).expand(B, T)
+    frames = []
+    for k in range(2):
+        seen = wall[..., k]
+        has = seen.any(1)
+        first = torch.where(has, seen.int().argmax(1), torch.full((B,), T))
+        last = torch.where(has, T - 1 - seen.flip(1).int().argmax(1), torch.full((B,), -1))
+        # after the last sighting until the next contact with either landmark; before the first, back to t = 1
+        nxt = torch.where(any_wall & (t_idx > last[:, None]), t_idx, torch.full_like(t_idx, T)).min(1).values
+        after = has[:, None] & (t_idx > last[:, None]) & (t_idx < nxt[:, None])
+        prev = torch.where(any_wall & (t_idx < first[:, None]), t_idx, torch.full_like(t_idx, -1)).max(1).values
+        before = has[:, None] & (t_idx < first[:, None]) & (t_idx > prev[:, None])
+        ref = torch.where(after, disp.gather(1, last.clamp(0, T - 1)[:, None]).expand(B, T), disp.gather(1, first.clamp(0, T - 1)[:, None]).expand(B, T))
+        frames.append((disp - ref, after | before | seen))
+    return frames
+
+
+def wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config: GridEMConfig | None = None) -> tuple[torch.Tensor, torch.Tensor | None, float]:
+    """An informed start ``(o_map [G, K], r_map [G, A] or None, landmark distance)`` from the two
+    landmark signals: each step is placed by dead reckoning (``moves``) from its episode's nearest
+    sighting of one landmark, one frame per landmark; the frames' distance is the one under which
+    all signals agree best, and the two are centred on 0 (the prior's gauge). Signals and rewards
+    are then averaged per grid cell."""
+    config = config or GridEMConfig()
+    B, T = act.shape
+    n_actions = len(moves)
+    frames = _landmark_frames(obs, act, moves, config)
+    # moves learned mirrored (left = +) put the left landmark on the latent's right: search in the mirror
+    placed_left = frames[0][0][frames[0][1]]
+    orient = 1.0 if placed_left.numel() == 0 or float(placed_left.mean()) >= 0 else -1.0
+    frames = [(orient * off, mask) for off, mask in frames]
+    bw = config.anchor_bin
+    edges = torch.arange(-45.0, 45.0 + 1e-9, bw, dtype=grid.dtype)
+
+    def binned(offset, mask):  # per-bin sums of every signal and counts
+        i = torch.bucketize(offset[mask], edges).clamp(1, len(edges) - 1) - 1
+        sums = torch.zeros(len(edges) - 1, obs.shape[-1], dtype=grid.dtype).index_add_(0, i, obs[mask])
+        return sums, torch.bincount(i, minlength=len(edges) - 1).to(grid.dtype)
+
+    # every signal: under a wrong distance one landmark's region falls inside the other's frame
+    sig_l, n_l = binned(*frames[0])
+    sig_r, n_r = binned(*frames[1])
+    best, best_w = -float("inf"), None
+    for shift in range(int(8 / bw), int(60 / bw)):  # right frame = left frame + shift bins
+        a, b = slice(shift, None), slice(None, len(edges) - 1 - shift)
+        w = torch.minimum(n_l[a], n_r[b])
+        if w.sum() < config.min_anchor_overlap:
+            continue
+        diff = ((sig_l[a] / n_l[a, None].clamp_min(1) - sig_r[b] / n_r[b, None].clamp_min(1)) ** 2).sum(-1)
+        score = -float((w * diff).sum() / w.sum())
+        if score > best:
+            best, best_w = score, shift * bw
+    if best_w is None:
+        n_both = int((frames[0][1].any(1) & frames[1][1].any(1)).sum())
+        raise GridEMError(
+            f"too few steps are placed from both landmarks (channels {list(config.landmarks)}; {n_both} of {B} "
+            f"episodes see both) to set their distance; use more episodes or a lower min_anchor_overlap"
+        )
+    pos = torch.full((B, T), float("nan"), dtype=grid.dtype)
+    pos = torch.where(frames[0][1], -best_w / 2 + frames[0][0], pos)
+    pos = torch.where(frames[1][1] & torch.isnan(pos), best_w / 2 + frames[1][0], pos)
+    placed = ~torch.isnan(pos)
+    cell = ((orient * pos[placed] - grid[0]) / (grid[1] - grid[0])).round().long().clamp(0, len(grid) - 1)
+    G = len(grid)
+    # sums and counts per cell, spread over a bin's width: positions dead-reckoned from one
+    # landmark share one fraction of a cell, and would leave every other cell empty
+    n = blur(grid, torch.bincount(cell, minlength=G).to(grid.dtype)[:, None], bw)
+    o_map = (blur(grid, torch.zeros(G, obs.shape[-1], dtype=grid.dtype).index_add_(0, cell, obs[placed]), bw) + prior_o) / (n + 1)
+    r_map = None
+    if rew is not None:
+        onehot = torch.nn.functional.one_hot(act[placed], n_actions).to(grid.dtype)
+        r_sums = blur(grid, torch.zeros(G, n_actions, dtype=grid.dtype).index_add_(0, cell, onehot * rew[placed][:, None]), bw)
+        na = blur(grid, torch.zeros(G, n_actions, dtype=grid.dtype).index_add_(0, cell, onehot), bw)
+        r_map = (r_sums + prior_r) / (na + 1)
+    return o_map, r_map, best_w
+
+
+@dataclass
+class GridFit:
+    """A grid-EM result: maps along ``grid [G]``, the moves per action, the visits per cell."""
+
+    grid: torch.Tensor
+    o_map: torch.Tensor  # [G, K]
+    r_map: torch.Tensor | None  # [G, A]
+    moves: tuple[float, ...]
+    occupancy: torch.Tensor  # [G]: expected visits per cell over the training data
+    history: list  # training log-likelihood per step, per iteration
+    final_ll: float  # per step, with the final maps and moves
+    landmark_distance: float | None  # of the last wall-anchored rebuild
+    seconds: float = 0.0
+
+
+def fit_grid_em(
+    obs: torch.Tensor,
+    act: torch.Tensor,
+    rew: torch.Tensor | None,
+    log_p0: torch.Tensor,
+    config: GridEMConfig | None = None,
+    moves: tuple[float, ...] | None = None,
+    start_maps: tuple[torch.Tensor, torch.Tensor] | None = None,
+    seed: int = 0,
+    episodes_at: Callable[[int], torch.Tensor] | None = None,
+    log: Callable[[str], None] | None = None,
+    on_iteration: Callable[[int, float, tuple], None] | None = None,
+) -> GridFit:
+    """Baum-Welch for ``obs [B, T, K]`` (float64), ``act [B, T]``, ``rew [B, T]`` or None, with the
+    latent's initial distribution ``log_p0 [G]`` on ``config.grid()``. ``moves`` are the shifts per
+    action (with ``learn_moves``, where they start; None: random); ``start_maps`` replace the configured start;
+    ``episodes_at(it)`` may choose a mask ``[B]`` of the episodes each iteration fits; ``log`` gets
+    a line per iteration, ``on_iteration(it, log-likelihood per step, moves)`` a call."""
+    import time
+
+    config = config or GridEMConfig()
+    t0 = time.perf_counter()
+    gen = torch.Generator().manual_seed(seed)
+    dtype = obs.dtype
+    grid = config.grid(dtype)
+    G, A = len(grid), 3 if moves is None else len(moves)
+    sd = math.exp(0.5 * config.log_var)
+    prior_o = obs.reshape(-1, obs.shape[-1]).mean(0)
+    prior_r = rew.mean() if rew is not None else None
+    if moves is None:
+        moves = tuple((config.init_moves_std * torch.randn(A, generator=gen, dtype=dtype)).tolist())
+    distance = None
+    if start_maps is not None:
+        o_map, r_map = (m.clone() if m is not None else None for m in start_maps)
+    elif config.start == "walls":
+        o_map, r_map, distance = wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config)
+    else:
+        o_map = prior_o + config.init_noise * torch.randn(G, obs.shape[-1], generator=gen, dtype=dtype)
+        r_map = None if rew is None else prior_r + config.init_noise * torch.randn(G, A, generator=gen, dtype=dtype)
+    scale = resolvable_scale(grid, config.move_scale())
+    P = move_matrices(grid, moves, scale, config.clip)
+    history = []
+    for it in range(config.iters):
+        if config.walls_at and it + 1 == config.walls_at:
+            o_map, r_map, distance = wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config)
+            if log:
+                log(f"grid EM: maps rebuilt from the landmarks at iteration {it + 1}, {distance:.1f} apart")
+        sub = episodes_at(it) if episodes_at is not None else slice(None)
+        o, a = obs[sub], act[sub]
+        r = rew[sub] if rew is not None else None
+        ll, gamma = smooth(log_p0, P, emission_log_density(o, a, r, o_map, r_map, sd), a)
+        o_map, r_map = m_step(gamma, o, a, r, prior_o, prior_r, A)
+        if config.learn_moves and it >= config.freeze_moves:
+            # a Gaussian shift's M-step: the mean expected displacement E[s_t+1] - E[s_t] per action
+            step = (gamma @ grid).diff(dim=1)
+            moves = tuple(float(step[a[:, :-1] == k].mean()) if bool((a[:, :-1] == k).any()) else moves[k] for k in range(A))
+            P = move_matrices(grid, moves, scale, config.clip)
+        width = config.smooth_start * (1 - it / config.smooth_iters) if config.smooth_iters > 0 else 0.0
+        o_map, r_map = blur(grid, o_map, width), blur(grid, r_map, width)
+        history.append(float(ll.mean() / act.shape[1]))
+        if on_iteration:
+            on_iteration(it, history[-1], moves)
+        if log:
+            log(f"grid EM iteration {it + 1}/{config.iters}: log p per step {history[-1]:.4f}, moves {[round(m, 2) for m in moves]}")
+    ll, gamma = smooth(log_p0, P, emission_log_density(obs, act, rew, o_map, r_map, sd), act)
+    return GridFit(grid, o_map, r_map, moves, gamma.sum((0, 1)), history, float(ll.mean() / act.shape[1]), distance, time.perf_counter() - t0)
