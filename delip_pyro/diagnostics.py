@@ -35,6 +35,10 @@ class DiagnosticConfig:
     door_tolerance: float = 1.0  # a predicted door's centre must lie this close to a true door
     max_door_width: float = 3.0  # wider "on" regions are blurs, not doors (true width: 2)
     k_steps: tuple[int, ...] = (1, 5, 10)
+    # the states aligned with position: "guide" (its mean states), "exact" (the model's own exact
+    # posterior means on a grid, 1-D latents only: a poor guide cannot hide a good model, nor a good
+    # guide a poor one) or "auto" (exact for a 1-D latent, else the guide's)
+    states: Literal["auto", "guide", "exact"] = "auto"
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -166,6 +170,39 @@ def count_doors(x: np.ndarray, door_signal: np.ndarray, doors, threshold=0.5, to
 
 
 @torch.no_grad()
+def exact_state_means(model, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None, around: torch.Tensor, n_grid: int = 241) -> tuple[torch.Tensor, float]:
+    """The posterior means ``E[s_t | o, r, a]`` ``[N, T, 1]`` under a 1-D ``model`` itself, by exact
+    forward-backward on a grid spanning ``around`` (e.g. the guide's states), the prior's +-4 sd and a margin: the
+    states a perfect guide would give, so the alignment judges the model alone. Also the model's
+    log-likelihood ``log p(o, r | a)`` per step (the ELBO's target, without a guide's gap)."""
+    from .grid_hmm import resolvable_scale, smooth
+
+    if model.latent_dim != 1:
+        raise ValueError("exact states need a 1-D latent; use states 'guide'")
+    loc0, scale0 = model.prior_params()
+    lo = min(float(around.min()), float(loc0 - 4 * scale0))
+    hi = max(float(around.max()), float(loc0 + 4 * scale0))
+    pad = 0.1 * (hi - lo)
+    grid = torch.linspace(lo - pad, hi + pad, n_grid, dtype=torch.float64)
+    g = grid[:, None].float()
+    log_p0 = torch.log_softmax(torch.distributions.Normal(loc0.double(), scale0.double()).log_prob(grid), 0)
+    mats = []
+    for a in range(3):
+        loc, scale = model.transition_params(g, torch.full((n_grid,), a, dtype=torch.long))
+        sd = resolvable_scale(grid, scale.double())  # [G, 1]
+        mats.append(torch.softmax(torch.distributions.Normal(loc.double(), sd).log_prob(grid[None, :]), dim=1))
+    P = torch.stack(mats)
+    o_loc, o_scale = model.observation_params(g)
+    log_e = torch.distributions.Normal(o_loc.double(), o_scale.double()).log_prob(observations.double()[:, :, None, :]).sum(-1)
+    if rewards is not None:
+        r = [model.reward_params(g, torch.full((n_grid,), a, dtype=torch.long)) for a in range(3)]
+        r_loc, r_scale = torch.stack([v[0] for v in r], 1).double(), torch.stack([v[1] for v in r], 1).double()  # [G, A]
+        log_e = log_e + torch.distributions.Normal(r_loc.T[actions], r_scale.T[actions]).log_prob(rewards.double()[..., None])
+    logp, gamma = smooth(log_p0, P, log_e, actions)
+    return (gamma @ grid).float()[..., None], float(logp.mean()) / actions.shape[1]
+
+
+@torch.no_grad()
 def k_step_accuracy(model, states: torch.Tensor, observations: torch.Tensor, actions: torch.Tensor, k: int, threshold=0.5) -> float:
     """Open-loop accuracy of the discretised observation ``k`` steps ahead: from the guide's state at
     ``t``, roll the transition mean forward with the true actions, threshold ``mu^o`` and compare."""
@@ -226,6 +263,12 @@ def evaluate_model(
     pomdp = DoorsPOMDP(env)
     obs, act, rew = data_tensors(data, next(model.parameters()).device)
     states = guide.sample_states(obs, act, rew if guide.config.reward_input else None, mean=True)
+    guide_r2 = align(states.cpu().numpy(), data.positions).r2
+    has_r = data.has_rewards if use_rewards is None else (use_rewards and data.has_rewards)
+    use_exact = config.states == "exact" or (config.states == "auto" and model.latent_dim == 1)
+    exact_ll = None
+    if use_exact:
+        states, exact_ll = exact_state_means(model, obs, act, rew if has_r else None, around=states)
     al = align(states.cpu().numpy(), data.positions, config.alignment)
 
     x = np.round(np.arange(env.x_min, env.x_max + 1e-9, config.grid_step), 6)
@@ -242,17 +285,18 @@ def evaluate_model(
     goal_peak, goal_elsewhere = goal_reward_peaks(x, r_pred[:, 2], env)
     wall_left = x - env.step_size < env.x_min
     wall_right = x + env.step_size > env.x_max
-    has_r = data.has_rewards if use_rewards is None else (use_rewards and data.has_rewards)
     out = {
         **doors,
         "goal_reward_found": bool(goal_peak > config.threshold and goal_elsewhere < config.threshold),
         "goal_reward_peak": goal_peak,
         "open_reward_max_elsewhere": goal_elsewhere,
         "wall_penalties_found": bool(r_pred[wall_left, 0].min() < -config.threshold and r_pred[wall_right, 1].min() < -config.threshold),
-        "alignment": {"method": al.method, "r2_position_on_latent": al.r2, "slope": al.slope, "intercept": al.intercept},
+        "alignment": {"method": al.method, "states": "exact" if use_exact else "guide", "r2_position_on_latent": al.r2, "slope": al.slope, "intercept": al.intercept,
+                      "guide_r2_position_on_latent": guide_r2},
         "observation_mae": float(np.abs(o_pred - o_true).mean()),
         "reward_mae": float(np.abs(r_pred - r_true).mean()),
         "heldout_elbo_per_step": evaluate_elbo(model, guide, data, seed=seed, use_rewards=has_r),
+        "heldout_log_likelihood_per_step": exact_ll,  # exact, on a grid (1-D latents with exact states; else None)
         "k_step_accuracy": {str(k): k_step_accuracy(model, states, obs, act, k, config.threshold) for k in (0,) + tuple(config.k_steps)},
         "no_door_baseline_accuracy": float(((obs > config.threshold).sum(-1) == 0).float().mean()),
         "episodes": data.n_episodes,

@@ -28,7 +28,7 @@ class GridEMConfig:
     """Settings of the grid EM. Defaults: the configuration that found all 4 doors and the goal
     reward on 5 of 5 seeds (README, "Session 4"), with moves learned from data."""
 
-    grid_points: int = 81
+    points: int = 81
     half_width: float = 20.0  # the grid spans [-half_width, half_width]; its edges bound the latent
     log_var: float = -3.0  # every emission's log-variance (the paper's clamp value)
     move_log_var: float | None = None  # the moves' log-variance (None: log_var); the grid adds half a cell
@@ -51,8 +51,8 @@ class GridEMConfig:
 
     def __post_init__(self) -> None:
         problems = []
-        if self.grid_points < 2:
-            problems.append(f"grid_points must be >= 2, got {self.grid_points}")
+        if self.points < 2:
+            problems.append(f"points must be >= 2, got {self.points}")
         for name in ("half_width", "anchor_bin"):
             if not getattr(self, name) > 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
@@ -80,7 +80,7 @@ class GridEMConfig:
 
     def grid(self, dtype=torch.float64) -> torch.Tensor:
         """The latent grid ``[G]``."""
-        return torch.linspace(-self.half_width, self.half_width, self.grid_points, dtype=dtype)
+        return torch.linspace(-self.half_width, self.half_width, self.points, dtype=dtype)
 
     def move_scale(self) -> float:
         """The moves' standard deviation before the grid's widening."""

@@ -26,9 +26,9 @@ CLAMP_PARTS = ("prior", "transition", "observation", "reward")
 class ModelConfig:
     """Architecture of the generative model (paper, "Learning Environment Models")."""
 
-    # measured (README): on seed 4, 14 min each, D = 2 beat D = 1 on R^2 of position (0.57 vs 0.30) and
-    # held-out ELBO (-0.30 vs -0.64); neither found doors. One seed pair only.
-    latent_dim: int = 2
+    # 1: the grid-EM start (InitConfig) is a 1-D position, and the diagnostic can then align the
+    # model's exact posterior. From a random start D = 2 had done better (README, session 3)
+    latent_dim: int = 1
     transition: Literal["linear", "gated"] = "linear"  # the paper's is linear; gated = DMM's
     transition_hidden: int = 100  # gated transition only
     hidden_dim: int = 100  # observation and reward MLPs: 3 linear layers, ReLU

@@ -26,7 +26,9 @@ from pyro.optim import Adam, ClippedAdam
 from .checkpoint import CheckpointError, capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
 from .config import add_dataclass_arguments, dataclass_from_arguments
 from .data import BalancedBatchSampler, TrajectoryDataset
+from .grid_em import GridEMConfig
 from .guide import DelipGuide, GuideConfig
+from .initialization import InitConfig, InitializationError, initialize_from_grid_em
 from .io import run_metadata
 from .model import DelipModel, ModelConfig
 from .model import load_model as _load_model
@@ -66,6 +68,12 @@ class TrainConfig:
     # nonzero ModelConfig.init_action_offset). 0: off. Measured (README): with it the transition found
     # left/right opposite with steps near the position's scale
     freeze_transition_epochs: int = 10
+    # epochs at the start with the whole model held, only the guide learning. None: every epoch after a
+    # grid-em start (InitConfig), none after a random one. Measured (README, session 5): joint SVI
+    # after the grid-em start raised the held-out ELBO while the model's exact log-likelihood fell
+    # from 1.72 to 0.79 nats per step and its 4 doors went; the ELBO's model gradient reads the
+    # guide's states, and the guide (R^2 0.5-0.6 of position) is the weaker part
+    freeze_model_epochs: int | None = None
     annealing_epochs: int = 20  # KL annealing: latent sites scaled from min_annealing to 1; 0: off
     min_annealing: float = 0.1
     # deterministic annealing: the observation and reward sites scaled from temper_start to 1 over
@@ -103,6 +111,8 @@ class TrainConfig:
         for name in ("max_epochs", "batch_size", "n_bins", "checkpoint_every", "num_threads", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.freeze_model_epochs is not None and self.freeze_model_epochs < 0:
+            raise ValueError(f"freeze_model_epochs must be >= 0 or None, got {self.freeze_model_epochs}")
         for name in ("max_steps", "clamp_epochs", "freeze_transition_epochs", "temper_epochs", "annealing_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -199,6 +209,8 @@ class Trainer:
         force: bool = False,
         progress: bool = True,
         log_path: str | Path | None = None,
+        init_config: InitConfig | None = None,
+        grid_config: GridEMConfig | None = None,
     ):
         self.config = config = config or TrainConfig()
         self.out = Path(out)
@@ -229,6 +241,11 @@ class Trainer:
             model_config = ModelConfig.from_saved(resumed["model_config"])
             guide_config = GuideConfig(**resumed["guide_config"])
             self.pretrained_path = resumed.get("pretrained")
+            try:
+                init_config = InitConfig(**resumed.get("init_config", {"method": "random"}))
+                grid_config = GridEMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in resumed.get("grid_config", {}).items()})
+            except TypeError as e:
+                raise TrainingError(f"{self.out}: its start's settings do not fit this version ({e}); retrain it") from None
         elif config.mode == "rewards-only":
             pre = load_checkpoint(pretrained, CHECKPOINT_KIND)
             model_config = ModelConfig.from_saved(pre["model_config"])
@@ -241,6 +258,12 @@ class Trainer:
                 guide_config = GuideConfig(**dict(guide_config.to_dict(), reward_input=False))
             self.pretrained_path = None
         self.model_config, self.guide_config = model_config, guide_config
+        self.init_config, self.grid_config = init_config or InitConfig(), grid_config or GridEMConfig()
+        if config.mode == "rewards-only":  # the pretrained model is the start
+            self.init_config = InitConfig(method="random")
+        self.freeze_model_epochs = config.freeze_model_epochs
+        if self.freeze_model_epochs is None:
+            self.freeze_model_epochs = math.inf if self.init_config.method == "grid-em" else 0
 
         torch.manual_seed(seed)
         np.random.seed(seed)
@@ -276,10 +299,29 @@ class Trainer:
         self.stale_epochs = 0
         self.elapsed_s = 0.0
         self.stop_reason = None
+        self.init_report = None
+        if resumed is None and self.init_config.method == "grid-em":
+            self._initialize()
         pyro.clear_param_store()
         if resumed is not None:
             self._restore(resumed)
         self.svi = self._make_svi()
+
+    def _svi_seconds(self) -> float:
+        """Seconds spent in SVI (the elapsed time less the start's)."""
+        return self.elapsed_s - ((self.init_report or {}).get("seconds_total") or 0.0)
+
+    def _initialize(self) -> None:
+        """The grid-EM start (:mod:`delip_pyro.initialization`); its time counts against the budget."""
+        t0 = time.perf_counter()
+        self._set_clamp(0)  # the guide's sleep phase simulates from the model as epoch 0 will see it
+        try:
+            self.init_report = initialize_from_grid_em(
+                self.model, self.guide, self.obs, self.act, self.rew, self.init_config, self.grid_config, seed=self.seed, progress=self.progress
+            )
+        except InitializationError as e:
+            raise TrainingError(str(e)) from None
+        self.elapsed_s = self.init_report["seconds_total"] = time.perf_counter() - t0
 
     # ---- pieces -----------------------------------------------------------------------------
     def _make_optim(self):
@@ -345,12 +387,19 @@ class Trainer:
             self.model.set_variance_clamp(on)
             self.guide.set_variance_clamp(on)
 
-    def _set_transition_frozen(self, epoch: int) -> None:
+    def _set_frozen(self, epoch: int) -> None:
+        """Hold the model (``freeze_model_epochs``) or its transition (``freeze_transition_epochs``)
+        at the start; a prior that is not learned stays fixed throughout."""
         if self.config.mode == "rewards-only":
             return
-        train = epoch >= self.config.freeze_transition_epochs
-        for p in self.model.transition.parameters():
-            p.requires_grad_(train)
+        model_on = epoch >= self.freeze_model_epochs
+        for name, p in self.model.named_parameters():
+            if name.startswith("prior_"):
+                p.requires_grad_(model_on and self.model_config.learn_prior)
+            elif name.startswith("transition."):
+                p.requires_grad_(model_on and epoch >= self.config.freeze_transition_epochs)
+            else:
+                p.requires_grad_(model_on)
 
     def _params_finite(self) -> bool:
         return all(torch.isfinite(p).all() for p in list(self.model.parameters()) + list(self.guide.parameters()))
@@ -375,9 +424,13 @@ class Trainer:
             "sampler": self.sampler.state_dict(),
             "rng": capture_rng_state(),
             "pretrained": self.pretrained_path,
+            "init_config": self.init_config.to_dict(),
+            "grid_config": self.grid_config.to_dict(),
+            "init_report": self.init_report,
             "data": {k: self.train_data.metadata.get(k) for k in ("seed", "policy", "env")}
             | {"episodes": self.train_data.n_episodes + self.heldout_data.n_episodes},
-            "metadata": run_metadata(self.seed, self.config.to_dict(), model=self.model_config.to_dict(), guide=self.guide_config.to_dict()),
+            "metadata": run_metadata(self.seed, self.config.to_dict(), model=self.model_config.to_dict(), guide=self.guide_config.to_dict(),
+                                     init=self.init_config.to_dict(), grid=self.grid_config.to_dict()),
         }
 
     def save(self) -> None:
@@ -394,6 +447,7 @@ class Trainer:
         self.best_heldout, self.stale_epochs = ck["best_heldout"], ck["stale_epochs"]
         self.elapsed_s = ck["elapsed_s"]
         self.sampler.load_state_dict(ck["sampler"])
+        self.init_report = ck.get("init_report")
         restore_rng_state(ck["rng"])
 
     def _log(self, row: dict, fresh: bool) -> None:
@@ -426,7 +480,7 @@ class Trainer:
         try:
             while self.epoch < max_epochs:
                 self._set_clamp(self.epoch)
-                self._set_transition_frozen(self.epoch)
+                self._set_frozen(self.epoch)
                 ann = torch.tensor(self._annealing(self.epoch), device=self.device)
                 temper = torch.tensor(self._temper(self.epoch), device=self.device)
                 losses = []
@@ -468,14 +522,15 @@ class Trainer:
                     "annealing": float(ann),
                     "likelihood_scale": float(temper),
                     "elapsed_s": round(self.elapsed_s, 2),
-                    "seconds_per_step": round(self.elapsed_s / max(1, self.step), 4),
+                    "seconds_per_step": round(self._svi_seconds() / max(1, self.step), 4),
                 }
                 self.history.append(row)
                 self._log(row, fresh_log)
                 fresh_log = False
                 if bar is not None:
                     if c.time_budget_s and self.epoch > 0:  # the budget may end the run first: resize the bar (and its ETA)
-                        left = math.ceil(max(0.0, c.time_budget_s - self.elapsed_s) / (self.elapsed_s / self.epoch))
+                        per_epoch = max(self._svi_seconds(), 1e-9) / self.epoch  # the start's minutes are not an epoch's
+                        left = math.ceil(max(0.0, c.time_budget_s - self.elapsed_s) / per_epoch)
                         bar.total = min(total, self.epoch + left)
                     bar.update(1)
                     bar.set_postfix(train=f"{train_elbo:.3f}", heldout=f"{held:.3f}", s_step=f"{row['seconds_per_step']:.3f}")
@@ -501,8 +556,9 @@ class Trainer:
             "stop_reason": self.stop_reason,
             "heldout_elbo_per_step": self.history[-1]["heldout_elbo_per_step"] if self.history else None,
             "elapsed_s": self.elapsed_s,
-            "seconds_per_step": self.elapsed_s / max(1, self.step),
+            "seconds_per_step": self._svi_seconds() / max(1, self.step),
             "checkpoint": str(self.out),
+            "init": self.init_report,
         }
 
 
@@ -522,11 +578,13 @@ def sleep_term(model: DelipModel, guide: DelipGuide, actions: torch.Tensor, with
 
 
 def fit_guide(
-    model: DelipModel, guide: DelipGuide, actions: torch.Tensor, steps: int, batch_size: int = 100, lr: float = 3e-3, with_rewards: bool = True
+    model: DelipModel, guide: DelipGuide, actions: torch.Tensor, steps: int, batch_size: int = 100, lr: float = 3e-3, with_rewards: bool = True,
+    on_step=None,
 ) -> list[float]:
     """Train only the guide against a fixed model by the sleep objective: each step simulates
     ``batch_size`` episodes for action sequences drawn from ``actions [N, T]`` and maximises
-    ``log q`` of their states. Returns the loss per step (nats per time step)."""
+    ``log q`` of their states. Returns the loss per step (nats per time step); ``on_step(loss)`` is
+    called after each."""
     opt = torch.optim.Adam(guide.parameters(), lr=lr)
     losses = []
     for _ in range(steps):
@@ -536,6 +594,8 @@ def fit_guide(
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
+        if on_step is not None:
+            on_step(losses[-1])
     return losses
 
 
@@ -577,6 +637,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             resume=args.resume,
             force=args.force,
             progress=not args.no_progress,
+            init_config=dataclass_from_arguments(InitConfig, args, prefix="init"),
+            grid_config=dataclass_from_arguments(GridEMConfig, args, prefix="grid"),
         )
         summary = trainer.run()
     except (CheckpointError, TrainingError) as e:
@@ -596,6 +658,8 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     add_dataclass_arguments(p, TrainConfig, title="training (SVI)")
     add_dataclass_arguments(p, ModelConfig, prefix="model", title="generative model")
     add_dataclass_arguments(p, GuideConfig, prefix="guide", title="guide")
+    add_dataclass_arguments(p, InitConfig, prefix="init", title="start (random, or from a grid-EM fit)")
+    add_dataclass_arguments(p, GridEMConfig, prefix="grid", title="grid EM (with --init-method grid-em)")
 
 
 def register(subparsers) -> None:

@@ -5,7 +5,8 @@ scored on fresh held-out episodes by ``delip_pyro.diagnostics.evaluate_model``.
     flock /tmp/delip-bench.lock python scripts/bench_model_quality.py --seeds 0 1 2 3 4 --budget-s 900 --out runs/quality
 
 Training options not given here keep the defaults of ``delip train``; pass others as JSON, e.g.
-``--train '{"lr": 0.003}' --model '{"latent_dim": 2}'``.
+``--train '{"lr": 0.003}' --model '{"latent_dim": 2}'``; the start: ``--init '{"method": "grid-em"}'``
+and the grid EM's settings ``--grid '{"iters": 50}'``. The budget covers the start and SVI together.
 """
 
 from __future__ import annotations
@@ -20,7 +21,9 @@ import torch
 
 from delip_pyro.data import collect_random
 from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model, plot_diagnostic
+from delip_pyro.grid_em import GridEMConfig
 from delip_pyro.guide import GuideConfig
+from delip_pyro.initialization import InitConfig
 from delip_pyro.io import atomic_write_json, run_metadata
 from delip_pyro.model import ModelConfig
 from delip_pyro.training import TrainConfig, Trainer, load_model_and_guide
@@ -35,6 +38,8 @@ def main(argv=None) -> int:
     p.add_argument("--train", default="{}", help="JSON of TrainConfig overrides")
     p.add_argument("--model", default="{}", help="JSON of ModelConfig overrides")
     p.add_argument("--guide", default="{}", help="JSON of GuideConfig overrides")
+    p.add_argument("--init", default="{}", help="JSON of InitConfig overrides (the start)")
+    p.add_argument("--grid", default="{}", help="JSON of GridEMConfig overrides (a grid-em start)")
     p.add_argument("--eval-episodes", type=int, default=500)
     p.add_argument("--resume", action="store_true", help="continue seeds whose checkpoints exist")
     p.add_argument("--force", action="store_true")
@@ -43,13 +48,14 @@ def main(argv=None) -> int:
     out = Path(args.out)
     tc = TrainConfig(**{"time_budget_s": args.budget_s, **json.loads(args.train)})
     mc, gc = ModelConfig(**json.loads(args.model)), GuideConfig(**json.loads(args.guide))
+    ic, grc = InitConfig(**json.loads(args.init)), GridEMConfig(**json.loads(args.grid))
     rows = []
     for seed in args.seeds:
         ck = out / f"seed{seed}.pt"
         data = collect_random(args.episodes, seed=seed)
         t0 = time.perf_counter()
         resume = args.resume and ck.exists()
-        summary = Trainer(data, ck, seed, mc, gc, tc, resume=resume, force=args.force, progress=True).run()
+        summary = Trainer(data, ck, seed, mc, gc, tc, resume=resume, force=args.force, progress=True, init_config=ic, grid_config=grc).run()
         minutes = (time.perf_counter() - t0) / 60
         model, guide, _ = load_model_and_guide(ck)
         held = collect_random(args.eval_episodes, seed=HELDOUT_SEED_OFFSET + seed)
@@ -68,13 +74,14 @@ def main(argv=None) -> int:
             "epochs": summary["epochs"],
             "s_per_step": round(summary["seconds_per_step"], 3),
             "stop_reason": summary["stop_reason"],
+            "init": summary["init"],
         }
         rows.append(row)
         atomic_write_json(out / f"seed{seed}.json", res)
         print(json.dumps(row), flush=True)
     ok = sum(r["doors_found"] == 4 and r["goal_reward_found"] for r in rows)
     print(f"all 4 doors and the goal reward: {ok} of {len(rows)} seeds; doors per seed {[r['doors_found'] for r in rows]}")
-    atomic_write_json(out / "summary.json", {"rows": rows, "successes": ok, **run_metadata(None, {"train": tc.to_dict(), "model": mc.to_dict(), "guide": gc.to_dict()}, seeds=args.seeds)})
+    atomic_write_json(out / "summary.json", {"rows": rows, "successes": ok, **run_metadata(None, {"train": tc.to_dict(), "model": mc.to_dict(), "guide": gc.to_dict(), "init": ic.to_dict(), "grid": grc.to_dict()}, seeds=args.seeds)})
     return 0
 
 

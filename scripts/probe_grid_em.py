@@ -48,7 +48,7 @@ def door_regions(grid: np.ndarray, signal: np.ndarray, threshold: float = 0.5) -
 def em_config(args) -> GridEMConfig:
     """The library's grid-EM settings from this probe's options."""
     return GridEMConfig(
-        grid_points=args.grid, half_width=args.half_width, log_var=args.log_var, move_log_var=args.move_log_var, clip=args.clip,
+        points=args.grid, half_width=args.half_width, log_var=args.log_var, move_log_var=args.move_log_var, clip=args.clip,
         learn_moves=args.learn_moves, init_moves_std=args.init_moves_std, freeze_moves=args.freeze_moves, iters=args.iters,
         walls_at=args.walls_at, init_noise=args.init_noise, smooth_start=args.smooth_start, smooth_iters=args.smooth_iters,
     )

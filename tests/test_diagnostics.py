@@ -87,7 +87,7 @@ def test_train_and_evaluate_model_commands(tmp_path):
     data = tmp_path / "d.npz"
     assert main(["collect", "--episodes", "30", "--steps", "12", "--seed", "2", "--out", str(data)]) == 0
     ck = tmp_path / "m.pt"
-    args = ["train", "--data", str(data), "--seed", "1", "--out", str(ck), "--max-epochs", "2", "--batch-size", "10", "--no-progress"]
+    args = ["train", "--data", str(data), "--seed", "1", "--out", str(ck), "--max-epochs", "2", "--batch-size", "10", "--no-progress", "--init-method", "random"]
     assert main(args) == 0
     assert main(args) == 2  # refuses to overwrite without --force or --resume
     out = tmp_path / "eval.json"
@@ -130,3 +130,27 @@ def test_reference_model_matches_the_true_signals_and_refuses_other_models():
     assert not any(p.requires_grad for p in model.parameters())
     with pytest.raises(ValueError, match="1-D model"):
         fit_reference_model(build(ModelConfig(latent_dim=2), GuideConfig())[0], data)
+
+
+def test_exact_states_judge_the_model_apart_from_its_guide():
+    # a known-good 1-D model with an untrained guide: the guide's states say nothing about position,
+    # the model's own exact posterior does, and its log-likelihood bounds the ELBO from above
+    from delip_pyro.diagnostics import DiagnosticConfig, evaluate_model, exact_state_means, fit_reference_model
+    from delip_pyro.guide import GuideConfig
+    from delip_pyro.model import ModelConfig
+    from delip_pyro.training import build, data_tensors
+
+    data = collect_random(200, seed=0, n_steps=30)
+    model, guide = build(ModelConfig(latent_dim=1, hidden_dim=32), GuideConfig())
+    fit_reference_model(model, data)
+    held = collect_random(100, seed=5, n_steps=30)
+    exact = evaluate_model(model, guide, held, DiagnosticConfig(states="exact"))
+    by_guide = evaluate_model(model, guide, held, DiagnosticConfig(states="guide"))
+    assert exact["alignment"]["states"] == "exact" and by_guide["alignment"]["states"] == "guide"
+    assert exact["alignment"]["r2_position_on_latent"] > 0.6 > by_guide["alignment"]["r2_position_on_latent"] + 0.3
+    assert exact["alignment"]["guide_r2_position_on_latent"] == pytest.approx(by_guide["alignment"]["r2_position_on_latent"])
+    assert exact["heldout_log_likelihood_per_step"] > exact["heldout_elbo_per_step"] and by_guide["heldout_log_likelihood_per_step"] is None
+    assert evaluate_model(model, guide, held)["alignment"]["states"] == "exact"  # "auto" on a 1-D latent
+    obs, act, rew = data_tensors(held)
+    with pytest.raises(ValueError, match="exact states need a 1-D latent"):
+        exact_state_means(build(ModelConfig(latent_dim=2), GuideConfig())[0], obs, act, rew, around=torch.zeros(1))

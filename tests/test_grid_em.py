@@ -46,8 +46,8 @@ def test_emission_log_density_matches_the_normal_densities():
 
 
 def test_config_rejects_bad_settings_by_name():
-    with pytest.raises(GridEMError, match="grid_points must be >= 2"):
-        GridEMConfig(grid_points=1)
+    with pytest.raises(GridEMError, match="points must be >= 2"):
+        GridEMConfig(points=1)
     with pytest.raises(GridEMError, match="landmarks must name two different"):
         GridEMConfig(landmarks=(0, 0))
     with pytest.raises(GridEMError, match="start must be"):

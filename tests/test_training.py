@@ -8,6 +8,7 @@ import torch
 from delip_pyro.checkpoint import load_checkpoint
 from delip_pyro.data import collect_random
 from delip_pyro.guide import GuideConfig
+from delip_pyro.initialization import InitConfig
 from delip_pyro.model import DelipModel, ModelConfig
 from delip_pyro.training import (
     NonFiniteLossError,
@@ -20,6 +21,7 @@ from delip_pyro.training import (
 )
 
 SMALL = dict(batch_size=10, checkpoint_every=1, eval_episodes=10, clamp_epochs=1, patience=0)
+RANDOM = InitConfig(method="random")  # these tests are about SVI; the grid-em start has its own (test_initialization)
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +32,7 @@ def data():
 def _trainer(data, path, **kw):
     extra = {k: kw.pop(k) for k in list(kw) if k in ("pretrained", "resume", "force")}
     cfg = TrainConfig(**{**SMALL, **kw})
-    return Trainer(data, path, seed=4, model_config=ModelConfig(hidden_dim=32), guide_config=GuideConfig(combiner_hidden=16), config=cfg, progress=False, **extra)
+    return Trainer(data, path, seed=4, model_config=ModelConfig(hidden_dim=32), guide_config=GuideConfig(combiner_hidden=16), config=cfg, progress=False, init_config=RANDOM, **extra)
 
 
 def test_elbo_improves_on_a_small_dataset(data, tmp_path):
@@ -158,7 +160,7 @@ def test_max_steps_stops_at_the_first_epoch_end_past_it(data, tmp_path):
 def test_freeze_transition_holds_it_for_the_first_epochs_only(data, tmp_path):
     tr = Trainer(
         data, tmp_path / "m.pt", seed=4, model_config=ModelConfig(hidden_dim=32, init_action_offset=1.0),
-        guide_config=GuideConfig(combiner_hidden=16), config=TrainConfig(**SMALL, max_epochs=2, freeze_transition_epochs=2), progress=False,
+        guide_config=GuideConfig(combiner_hidden=16), config=TrainConfig(**SMALL, max_epochs=2, freeze_transition_epochs=2), progress=False, init_config=RANDOM,
     )
     t0 = {n: p.detach().clone() for n, p in tr.model.transition.named_parameters()}
     o0 = [p.detach().clone() for p in tr.model.observation.parameters()]
@@ -171,10 +173,24 @@ def test_freeze_transition_holds_it_for_the_first_epochs_only(data, tmp_path):
         TrainConfig(freeze_transition_epochs=-1)
 
 
+def test_freeze_model_trains_only_the_guide_first(data, tmp_path):
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=2, freeze_model_epochs=2, freeze_transition_epochs=0)
+    m0 = {n: p.detach().clone() for n, p in tr.model.named_parameters()}
+    g0 = [p.detach().clone() for p in tr.guide.parameters()]
+    tr.run()
+    assert all(torch.equal(m0[n], p) for n, p in tr.model.named_parameters())
+    assert any(not torch.equal(a, p) for a, p in zip(g0, tr.guide.parameters()))
+    tr.run(max_epochs=3)  # then the model learns too, all but the fixed prior
+    changed = {n for n, p in tr.model.named_parameters() if not torch.equal(m0[n], p)}
+    assert {"transition.offset", "observation.0.weight", "reward.0.weight"} <= changed and not changed & {"prior_loc", "prior_log_var"}
+    with pytest.raises(ValueError, match="freeze_model_epochs"):
+        TrainConfig(freeze_model_epochs=-1)
+
+
 def test_a_fixed_prior_stays_put_and_tempering_is_logged(data, tmp_path):
     tr = Trainer(
         data, tmp_path / "m.pt", seed=4, model_config=ModelConfig(hidden_dim=32, learn_prior=False),
-        guide_config=GuideConfig(combiner_hidden=16), config=TrainConfig(**SMALL, max_epochs=3, temper_epochs=2, temper_start=0.2), progress=False,
+        guide_config=GuideConfig(combiner_hidden=16), config=TrainConfig(**SMALL, max_epochs=3, temper_epochs=2, temper_start=0.2), progress=False, init_config=RANDOM,
     )
     loc, log_var = tr.model.prior_loc.detach().clone(), tr.model.prior_log_var.detach().clone()
     tr.run()

@@ -45,6 +45,7 @@ class ExperimentConfig:
     delip_pretrain_max_steps: int = 0
     delip_time_budget_s: float = 900.0  # per training run (a cell, or a seed's pretraining)
     delip_pretrain_time_budget_s: float = 900.0
+    delip_init: str = "grid-em"  # the model's start (InitConfig.method): "grid-em" or "random"
     drqn_max_epochs: int = 10000  # DRQN epochs are mini-batch updates (see DRQNConfig)
     drqn_pretrain_max_epochs: int = 10000
     drqn_time_limit_s: float = 900.0
@@ -61,6 +62,8 @@ class ExperimentConfig:
             raise ValueError("train_episodes must list sizes of at least 2 episodes (one is held out)")
         if not self.seeds:
             raise ValueError("seeds must list at least one seed")
+        if self.delip_init not in ("grid-em", "random"):
+            raise ValueError(f"delip_init must be 'grid-em' or 'random', got {self.delip_init!r}")
         for name in ("eval_episodes", "pretrain_episodes", "simulations", "rollout_depth", "particles", "workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -105,6 +108,7 @@ PRESETS: dict[str, dict] = {
         "delip_max_epochs": 2,
         "delip_time_budget_s": 30.0,
         "delip_pretrain_time_budget_s": 30.0,
+        "delip_init": "random",  # 10 to 20 episodes see too few walls for the grid-em start
         "drqn_max_epochs": 20,
         "drqn_pretrain_max_epochs": 20,
         "drqn_time_limit_s": 30.0,
@@ -165,7 +169,7 @@ def pretrain_delip(config: ExperimentConfig, path: Path, seed: int) -> None:
 
     path.mkdir(parents=True, exist_ok=True)
     tc = _delip_train_config(config, "pretrain")
-    Trainer(_reward_free(seed, config), path / "model.pt", seed, config=tc, progress=False, force=True).run()
+    Trainer(_reward_free(seed, config), path / "model.pt", seed, config=tc, progress=False, force=True, init_config=_delip_init(config)).run()
 
 
 def _delip_train_config(config: ExperimentConfig, mode: str):
@@ -176,6 +180,13 @@ def _delip_train_config(config: ExperimentConfig, mode: str):
     return TrainConfig(mode=mode, max_epochs=config.delip_max_epochs,
                        max_steps=config.delip_pretrain_max_steps if pre else config.delip_max_steps,
                        time_budget_s=config.delip_pretrain_time_budget_s if pre else config.delip_time_budget_s)
+
+
+def _delip_init(config: ExperimentConfig):
+    """The start of a DELIP training run (Rewards-Only always starts from its pretraining)."""
+    from ..initialization import InitConfig
+
+    return InitConfig(method=config.delip_init)
 
 
 def pretrain_drqn(config: ExperimentConfig, path: Path, seed: int) -> None:
@@ -203,7 +214,7 @@ def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -
         (pre,) = deps.values()
         mode, pretrained = "rewards-only", pre / "model.pt"
     tc = _delip_train_config(config, mode)
-    Trainer(data, ckpt, cell.seed, config=tc, pretrained=pretrained, progress=False, force=True).run()
+    Trainer(data, ckpt, cell.seed, config=tc, pretrained=pretrained, progress=False, force=True, init_config=_delip_init(config)).run()
     train_seconds = time.perf_counter() - t0
     pomcp, filt = _planning_configs(config)
     agent = DELIPAgent(load_model(ckpt), pomcp, filt, seed=cell.seed)

@@ -1,0 +1,202 @@
+"""An informed start for the DELIP model and guide: a grid-EM fit, regressed into the networks.
+
+SVI from a random start lands in the "missing door" optimum on most seeds, and so does exact EM on a
+grid from a flat start: the optimum is the likelihood's, not the guide's (README, "Session 4"). EM
+on a grid whose maps are rebuilt once from the landmark signals (:mod:`delip_pyro.grid_em`) finds
+the world. This module carries such a fit into the model: the latent's first coordinate is the
+grid's position, the linear transition moves it by the learned shifts, the observation and reward
+nets are regressed on the per-cell maps, and the guide learns by the sleep phase against that model
+(``training.fit_guide``) before SVI trains everything jointly.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable, Literal
+
+import torch
+from torch.nn import functional as F
+
+from .grid_em import GridEMConfig, GridFit, fit_grid_em
+from .model import N_ACTIONS, OBS_DIM, DelipModel
+
+
+class InitializationError(ValueError):
+    """The model cannot be initialised as asked; the message says why."""
+
+
+@dataclass(frozen=True)
+class InitConfig:
+    """How the model and guide start before SVI. ``grid-em``: from a grid-EM fit of the first
+    ``episodes`` training episodes (its settings: :class:`~delip_pyro.grid_em.GridEMConfig`)."""
+
+    # grid-em: measured (README, session 5) to find all 4 doors and the goal reward where SVI from a
+    # random start found them on 1 seed of 5
+    method: Literal["random", "grid-em"] = "grid-em"
+    episodes: int = 2000  # training episodes the grid EM fits (more: slower, a few minutes per 2,000)
+    regress_steps: int = 3000  # Adam steps fitting the observation and reward nets to the maps
+    regress_lr: float = 3e-3
+    regress_margin: float = 5.0  # the nets also learn the maps' edge values this far beyond the grid
+    sleep_steps: int = 1500  # guide steps by the sleep phase against the initialised model
+    sleep_lr: float = 3e-3
+    batch_size: int = 100
+
+    def __post_init__(self) -> None:
+        if self.method not in ("random", "grid-em"):
+            raise InitializationError(f"init method must be 'random' or 'grid-em', got {self.method!r}")
+        for name in ("episodes", "regress_steps", "batch_size"):
+            if getattr(self, name) < 1:
+                raise InitializationError(f"init {name} must be >= 1, got {getattr(self, name)}")
+        if self.sleep_steps < 0 or self.regress_margin < 0:
+            raise InitializationError("init sleep_steps and regress_margin must be >= 0")
+        for name in ("regress_lr", "sleep_lr"):
+            if not getattr(self, name) > 0:
+                raise InitializationError(f"init {name} must be > 0, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _interp(grid: torch.Tensor, values: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``values [G, K]`` read at ``x [n]`` by linear interpolation, held constant beyond the grid: ``[n, K]``."""
+    x = x.clamp(float(grid[0]), float(grid[-1]))
+    i = torch.bucketize(x, grid).clamp(1, len(grid) - 1)
+    w = ((x - grid[i - 1]) / (grid[i] - grid[i - 1]))[:, None]
+    return (1 - w) * values[i - 1] + w * values[i]
+
+
+def regress_maps(model: DelipModel, fit: GridFit, config: InitConfig, seed: int = 0) -> dict:
+    """Fit the observation (and, if the fit has rewards, the reward) net's means to the grid maps,
+    their log-variances to the clamp value, at positions drawn uniformly over the grid and a margin;
+    latent coordinates beyond the first are drawn from the prior, so the nets learn to ignore them.
+    Returns the final root-mean-square errors."""
+    gen = torch.Generator().manual_seed(seed)
+    grid = fit.grid.float()
+    o_map = fit.o_map.float()
+    r_map = fit.r_map.float() if fit.r_map is not None else None
+    D = model.latent_dim
+    params = list(model.observation.parameters()) + (list(model.reward.parameters()) if r_map is not None else [])
+    opt = torch.optim.Adam(params, lr=config.regress_lr)
+    lo, hi = float(grid[0]) - config.regress_margin, float(grid[-1]) + config.regress_margin
+    prior_loc, prior_scale = (p.detach() for p in model.prior_params())
+    target_log_var = model.config.clamp_log_var
+    n = 512
+    for _ in range(config.regress_steps):
+        x = lo + (hi - lo) * torch.rand(n, generator=gen)
+        s = prior_loc + prior_scale * torch.randn(n, D, generator=gen)
+        s[:, 0] = x
+        out = model.observation(s / model.config.net_input_scale)
+        loss = F.mse_loss(out[:, :OBS_DIM], _interp(grid, o_map, x)) + 0.01 * F.mse_loss(out[:, OBS_DIM:], torch.full_like(out[:, OBS_DIM:], target_log_var))
+        if r_map is not None:
+            a = torch.randint(0, N_ACTIONS, (n,), generator=gen)
+            rout = model.reward(torch.cat([s / model.config.net_input_scale, F.one_hot(a, N_ACTIONS).float()], -1))
+            target = _interp(grid, r_map, x).gather(1, a[:, None])[:, 0]
+            loss = loss + F.mse_loss(rout[:, 0], target) + 0.01 * F.mse_loss(rout[:, 1], torch.full_like(target, target_log_var))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        s = torch.zeros(len(grid), D)
+        s[:, 0] = grid
+        o_err = float(((model.observation_params(s)[0] - o_map) ** 2).mean().sqrt())
+        r_err = None
+        if r_map is not None:
+            a = torch.arange(N_ACTIONS).repeat(len(grid))
+            r_pred = model.reward_params(s.repeat_interleave(N_ACTIONS, 0), a)[0].reshape(len(grid), N_ACTIONS)
+            r_err = float(((r_pred - r_map) ** 2).mean().sqrt())
+    return {"observation_rmse": o_err, "reward_rmse": r_err}
+
+
+def set_transition(model: DelipModel, moves: tuple[float, ...]) -> None:
+    """The linear transition as the grid's moves: identity in the state, action ``a`` shifting the
+    first coordinate by ``moves[a]``, the other coordinates not at all."""
+    if model.config.transition != "linear":
+        raise InitializationError(f"the grid-em start needs the linear transition, not {model.config.transition!r}")
+    with torch.no_grad():
+        tr = model.transition
+        tr.A.copy_(torch.eye(model.latent_dim))
+        tr.offset.zero_()
+        tr.offset[:, 0] = torch.as_tensor(moves, dtype=tr.offset.dtype)
+
+
+def initialize_from_grid_em(
+    model: DelipModel,
+    guide,
+    observations: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor | None,
+    config: InitConfig,
+    grid_config: GridEMConfig,
+    seed: int = 0,
+    log: Callable[[str], None] | None = None,
+    progress: bool = False,
+) -> dict:
+    """Start ``model`` and ``guide`` from a grid-EM fit of ``observations [N, T, 3]``, ``actions [N, T]``,
+    ``rewards [N, T]`` or None (the first ``config.episodes``). The model's variance clamp should be
+    set as training will begin, since the guide's sleep phase simulates from it. Returns a report
+    (moves, landmark distance, regression errors, the sleep loss, seconds per stage)."""
+    from .training import fit_guide
+
+    n = min(config.episodes, len(actions))
+    obs = observations[:n].double()
+    act = actions[:n]
+    rew = rewards[:n].double() if rewards is not None else None
+    grid = grid_config.grid()
+    loc, scale = (float(v[0]) for v in model.prior_params())
+    log_p0 = torch.log_softmax(torch.distributions.Normal(loc, scale).log_prob(grid), 0)
+    t0 = time.perf_counter()
+    with _bar(progress, grid_config.iters, "grid EM") as bar:
+        def on_iteration(it, ll, moves):
+            bar.update(1)
+            bar.set_postfix(log_p=f"{ll:.3f}", moves=" ".join(f"{m:+.2f}" for m in moves))
+
+        try:
+            fit = fit_grid_em(obs, act, rew, log_p0, grid_config, seed=seed, log=log, on_iteration=on_iteration)
+        except ValueError as e:
+            raise InitializationError(f"grid-em start: {e}") from None
+    t1 = time.perf_counter()
+    set_transition(model, fit.moves)
+    errors = regress_maps(model, fit, config, seed=seed)
+    t2 = time.perf_counter()
+    torch.manual_seed(seed)
+    sleep = []
+    if config.sleep_steps:
+        with _bar(progress, config.sleep_steps, "guide (sleep phase)") as bar:
+            def on_step(loss):
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss:.3f}")
+
+            sleep = fit_guide(model, guide, act, config.sleep_steps, config.batch_size, config.sleep_lr,
+                              with_rewards=rewards is not None, on_step=on_step)
+    t3 = time.perf_counter()
+    doors = _on_centres(fit.grid, fit.o_map[:, 2]) if fit.o_map.shape[1] > 2 else []
+    report = {
+        "method": "grid-em",
+        "episodes": n,
+        "moves": [round(m, 4) for m in fit.moves],
+        "landmark_distance": fit.landmark_distance,
+        "grid_log_likelihood_per_step": fit.final_ll,
+        "doors_along_latent": doors,
+        **errors,
+        "sleep_loss_first_last": [sleep[0], float(sum(sleep[-50:]) / len(sleep[-50:]))] if sleep else None,
+        "seconds": {"grid_em": round(t1 - t0, 1), "regression": round(t2 - t1, 1), "sleep": round(t3 - t2, 1)},
+    }
+    if log:
+        log(f"grid-em start: moves {report['moves']}, doors along the latent {doors}, regression rmse "
+            f"{errors['observation_rmse']:.3f}, {report['seconds']}")
+    return report
+
+
+def _bar(progress: bool, total: int, desc: str):
+    """A tqdm bar (a context manager) that shows nothing unless ``progress``."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, dynamic_ncols=True, disable=not progress)
+
+
+def _on_centres(grid: torch.Tensor, signal: torch.Tensor, threshold: float = 0.5) -> list:
+    """Centres of the grid's runs with ``signal > threshold``."""
+    from .diagnostics import on_regions
+
+    return [round(0.5 * (a + b), 2) for a, b in on_regions(grid.numpy(), signal.numpy(), threshold)]

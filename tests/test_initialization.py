@@ -1,0 +1,119 @@
+"""The grid-EM start: the transition takes the moves, the nets the maps, and training starts from it."""
+
+import numpy as np
+import pytest
+import torch
+
+from delip_pyro.checkpoint import load_checkpoint
+from delip_pyro.cli import main as cli_main
+from delip_pyro.data import collect_random
+from delip_pyro.envs import DoorsPOMDP
+from delip_pyro.grid_em import GridEMConfig, GridFit
+from delip_pyro.guide import GuideConfig
+from delip_pyro.initialization import InitConfig, InitializationError, regress_maps, set_transition
+from delip_pyro.model import DelipModel, ModelConfig
+from delip_pyro.training import TrainConfig, Trainer, TrainingError
+
+
+def _true_fit(env) -> GridFit:
+    grid = GridEMConfig().grid()
+    pomdp = DoorsPOMDP(env)
+    x = np.clip(grid.numpy(), env.x_min, env.x_max)
+    r = np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(3)], 1)
+    o = torch.as_tensor(pomdp.signal_means(x), dtype=torch.float64)
+    return GridFit(grid, o, torch.as_tensor(r, dtype=torch.float64), (-1.0, 1.0, 0.0), torch.ones(len(grid)), [], 0.0, 28.0)
+
+
+@pytest.mark.parametrize("latent_dim", [1, 2])
+def test_regression_puts_the_maps_into_the_nets(latent_dim):
+    env = collect_random(1, seed=0, n_steps=2).env_config
+    fit = _true_fit(env)
+    model = DelipModel(ModelConfig(latent_dim=latent_dim))
+    torch.manual_seed(0)
+    err = regress_maps(model, fit, InitConfig(method="grid-em", regress_steps=1000), seed=0)
+    assert err["observation_rmse"] < 0.12 and err["reward_rmse"] < 0.25
+    with torch.no_grad():
+        s = torch.zeros(len(env.doors), latent_dim)
+        s[:, 0] = torch.as_tensor(env.doors, dtype=torch.float32)
+        assert (model.observation_params(s)[0][:, 2] > 0.5).all()  # a door signal at every door
+        if latent_dim == 2:  # the extra coordinate is ignored
+            s[:, 1] = 6.0
+            assert (model.observation_params(s)[0][:, 2] > 0.5).all()
+
+
+def test_set_transition_uses_the_moves_on_the_first_coordinate():
+    model = DelipModel(ModelConfig(latent_dim=2))
+    set_transition(model, (0.9, -1.1, 0.05))
+    s = torch.tensor([[3.0, 2.0], [3.0, 2.0], [3.0, 2.0]])
+    loc, _ = model.transition_params(s, torch.tensor([0, 1, 2]))
+    assert torch.allclose(loc, torch.tensor([[3.9, 2.0], [1.9, 2.0], [3.05, 2.0]]))
+    with pytest.raises(InitializationError, match="needs the linear transition"):
+        set_transition(DelipModel(ModelConfig(transition="gated")), (1.0, -1.0, 0.0))
+
+
+def test_init_config_rejects_bad_values():
+    with pytest.raises(InitializationError, match="init method must be 'random' or 'grid-em'"):
+        InitConfig(method="magic")
+    with pytest.raises(InitializationError, match="init episodes must be >= 1"):
+        InitConfig(episodes=0)
+
+
+FAST_GRID = GridEMConfig(iters=4, walls_at=3, freeze_moves=1, smooth_iters=2)
+FAST_INIT = InitConfig(method="grid-em", episodes=400, regress_steps=200, sleep_steps=20)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return collect_random(450, seed=2, n_steps=60)
+
+
+def _trainer(data, path, **kw):
+    cfg = TrainConfig(batch_size=50, checkpoint_every=1, eval_episodes=20, patience=0, max_epochs=kw.pop("max_epochs", 1), **kw.pop("train", {}))
+    return Trainer(data, path, seed=3, model_config=ModelConfig(latent_dim=1, hidden_dim=32), guide_config=GuideConfig(combiner_hidden=16),
+                   config=cfg, progress=False, init_config=kw.pop("init", FAST_INIT), grid_config=FAST_GRID, **kw)
+
+
+def test_trainer_starts_from_the_grid_fit_and_resumes_without_refitting(data, tmp_path):
+    path = tmp_path / "m.pt"
+    tr = _trainer(data, path)
+    report = tr.init_report
+    assert report["method"] == "grid-em" and report["episodes"] == 400 and report["landmark_distance"] is not None
+    # the transition is the grid's moves, the clock includes the start
+    assert torch.allclose(tr.model.transition.offset[:, 0], torch.tensor(report["moves"]), atol=1e-4)
+    assert tr.elapsed_s == pytest.approx(report["seconds_total"]) and tr.elapsed_s > 0
+    summary = tr.run()
+    assert summary["init"] == report and summary["seconds_per_step"] < tr.elapsed_s / summary["steps"]
+    ck = load_checkpoint(path, "delip-model")
+    assert ck["init_report"] == report and ck["init_config"]["method"] == "grid-em" and ck["grid_config"]["iters"] == 4
+    assert ck["metadata"]["init"]["episodes"] == 400
+    resumed = _trainer(data, path, resume=True, max_epochs=2)
+    assert resumed.init_report == report and resumed.init_config == FAST_INIT and resumed.grid_config == FAST_GRID
+    resumed.run()
+    fresh = _trainer(data, tmp_path / "again.pt", max_epochs=2)  # same seed, same start, same run
+    fresh.run()
+    assert fresh.history[-1]["heldout_elbo_per_step"] == pytest.approx(resumed.history[-1]["heldout_elbo_per_step"], rel=1e-5)
+
+
+def test_pretraining_without_rewards_starts_from_the_grid_fit(data, tmp_path):
+    tr = _trainer(data.without_rewards(), tmp_path / "p.pt", train={"mode": "pretrain"})
+    assert tr.init_report["reward_rmse"] is None
+    tr.run()
+
+
+def test_too_few_wall_sightings_give_one_clear_error(tmp_path):
+    small = collect_random(6, seed=0, n_steps=5)
+    with pytest.raises(TrainingError, match="grid-em start: too few steps are placed from both landmarks"):
+        _trainer(small, tmp_path / "m.pt", init=InitConfig(method="grid-em", episodes=20))
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_delip_train_takes_the_start_on_the_command_line(tmp_path, capsys):
+    small = collect_random(6, seed=0, n_steps=5)
+    small.save(tmp_path / "d.npz")
+    rc = cli_main(["train", "--data", str(tmp_path / "d.npz"), "--seed", "0", "--out", str(tmp_path / "m.pt"), "--init-method", "grid-em",
+                   "--grid-iters", "2", "--grid-walls-at", "2", "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "too few steps are placed from both landmarks" in err and "Traceback" not in err
+    with pytest.raises(SystemExit):
+        cli_main(["train", "--data", str(tmp_path / "d.npz"), "--seed", "0", "--out", str(tmp_path / "m.pt"), "--init-method", "magic"])
