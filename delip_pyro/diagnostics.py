@@ -139,6 +139,11 @@ def on_regions(x: np.ndarray, signal: np.ndarray, threshold=0.5) -> list[tuple[f
     return regions
 
 
+def on_centres(x: np.ndarray, signal: np.ndarray, threshold=0.5) -> list[float]:
+    """The centres of the runs of ``signal > threshold`` along ``x`` (see :func:`on_regions`)."""
+    return [round(0.5 * (a + b), 2) for a, b in on_regions(x, signal, threshold)]
+
+
 def goal_reward_peaks(x: np.ndarray, open_reward: np.ndarray, env: DoorsConfig) -> tuple[float, float]:
     """The predicted reward for "open" along ``x``: its peak in front of the goal door, and its
     peak more than a unit beyond that window (a found goal reward: the first above the threshold,
@@ -175,7 +180,7 @@ def exact_state_means(model, observations: torch.Tensor, actions: torch.Tensor, 
     forward-backward on a grid spanning ``around`` (e.g. the guide's states), the prior's +-4 sd and a margin: the
     states a perfect guide would give, so the alignment judges the model alone. Also the model's
     log-likelihood ``log p(o, r | a)`` per step (the ELBO's target, without a guide's gap)."""
-    from .grid_hmm import resolvable_scale, smooth
+    from .grid_hmm import model_on_grid, smooth
 
     if model.latent_dim != 1:
         raise ValueError("exact states need a 1-D latent; use states 'guide'")
@@ -184,20 +189,7 @@ def exact_state_means(model, observations: torch.Tensor, actions: torch.Tensor, 
     hi = max(float(around.max()), float(loc0 + 4 * scale0))
     pad = 0.1 * (hi - lo)
     grid = torch.linspace(lo - pad, hi + pad, n_grid, dtype=torch.float64)
-    g = grid[:, None].float()
-    log_p0 = torch.log_softmax(torch.distributions.Normal(loc0.double(), scale0.double()).log_prob(grid), 0)
-    mats = []
-    for a in range(3):
-        loc, scale = model.transition_params(g, torch.full((n_grid,), a, dtype=torch.long))
-        sd = resolvable_scale(grid, scale.double())  # [G, 1]
-        mats.append(torch.softmax(torch.distributions.Normal(loc.double(), sd).log_prob(grid[None, :]), dim=1))
-    P = torch.stack(mats)
-    o_loc, o_scale = model.observation_params(g)
-    log_e = torch.distributions.Normal(o_loc.double(), o_scale.double()).log_prob(observations.double()[:, :, None, :]).sum(-1)
-    if rewards is not None:
-        r = [model.reward_params(g, torch.full((n_grid,), a, dtype=torch.long)) for a in range(3)]
-        r_loc, r_scale = torch.stack([v[0] for v in r], 1).double(), torch.stack([v[1] for v in r], 1).double()  # [G, A]
-        log_e = log_e + torch.distributions.Normal(r_loc.T[actions], r_scale.T[actions]).log_prob(rewards.double()[..., None])
+    log_p0, P, log_e = model_on_grid(model, grid, observations, actions, rewards)
     logp, gamma = smooth(log_p0, P, log_e, actions)
     return (gamma @ grid).float()[..., None], float(logp.mean()) / actions.shape[1]
 
@@ -279,7 +271,7 @@ def evaluate_model(
         [model.reward_params(s_grid, torch.full((len(x),), a, dtype=torch.long, device=states.device))[0].cpu().numpy() for a in range(3)],
         axis=1,
     )
-    r_true = np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(3)], axis=1)
+    r_true = pomdp.reward_table(x)
     doors = count_doors(x, o_pred[:, 2], env.doors, config.threshold, config.door_tolerance, config.max_door_width)
 
     goal_peak, goal_elsewhere = goal_reward_peaks(x, r_pred[:, 2], env)

@@ -14,16 +14,43 @@ def resolvable_scale(grid: torch.Tensor, scale):
     return (scale**2 + (float(grid[1] - grid[0]) / 2) ** 2) ** 0.5
 
 
+def gaussian_moves(grid: torch.Tensor, loc: torch.Tensor, scale) -> torch.Tensor:
+    """Row-normalised ``s' ~ N(loc[a, i], scale)`` from each cell ``i`` of ``grid [G]``: ``loc [A, G]``,
+    ``scale`` a number or ``[A, G]`` -> ``[A, G, G]``."""
+    scale = torch.as_tensor(scale, dtype=grid.dtype)
+    if scale.dim():
+        scale = scale[..., None]
+    return torch.softmax(torch.distributions.Normal(loc[..., None], scale).log_prob(grid), dim=-1)
+
+
 def move_matrices(grid: torch.Tensor, moves, scale: float, clip: float | None = None) -> torch.Tensor:
     """Row-normalised Gaussian moves ``s' ~ N(clip(s + move_a), scale)`` on ``grid [G]``, one per
     action: ``[A, G, G]``. ``clip`` bounds the mean to ``[-clip, clip]`` (walls); None: linear moves."""
-    mats = []
-    for d in moves:
-        loc = grid[:, None] + float(d)
-        if clip is not None:
-            loc = loc.clamp(-clip, clip)
-        mats.append(torch.softmax(torch.distributions.Normal(loc, scale).log_prob(grid[None, :]), dim=1))
-    return torch.stack(mats)
+    loc = grid + torch.as_tensor([float(d) for d in moves], dtype=grid.dtype)[:, None]
+    if clip is not None:
+        loc = loc.clamp(-clip, clip)
+    return gaussian_moves(grid, loc, scale)
+
+
+def model_on_grid(model, grid: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A 1-D state-space model (``prior_params``, ``transition_params``, ``observation_params``,
+    ``reward_params``, as :class:`delip_pyro.model.DelipModel`) as an HMM on ``grid [G]``:
+    ``(log_p0 [G], P [A, G, G], log_e [B, T, G])`` for ``obs [B, T, K]``, ``act [B, T]``, ``rew [B, T]``
+    or None, in ``grid``'s dtype; differentiable in the model's parameters."""
+    G, A = len(grid), 3
+    loc0, scale0 = model.prior_params()
+    g = grid[:, None].to(loc0.dtype)
+    log_p0 = torch.log_softmax(torch.distributions.Normal(loc0.to(grid.dtype), scale0.to(grid.dtype)).log_prob(grid), 0)
+    moves = [model.transition_params(g, torch.full((G,), a, dtype=torch.long)) for a in range(A)]
+    loc = torch.stack([m[0][:, 0] for m in moves]).to(grid.dtype)  # [A, G]
+    P = gaussian_moves(grid, loc, resolvable_scale(grid, torch.stack([m[1][:, 0] for m in moves]).to(grid.dtype)))
+    o_loc, o_scale = (v.to(grid.dtype) for v in model.observation_params(g))
+    log_e = torch.distributions.Normal(o_loc, o_scale).log_prob(obs.to(grid.dtype)[:, :, None, :]).sum(-1)
+    if rew is not None:
+        r_loc, r_scale = model.reward_params(g.repeat(A, 1), torch.arange(A).repeat_interleave(G))
+        r_loc, r_scale = r_loc.view(A, G).to(grid.dtype), r_scale.view(A, G).to(grid.dtype)
+        log_e = log_e + torch.distributions.Normal(r_loc[act], r_scale[act]).log_prob(rew.to(grid.dtype)[..., None])
+    return log_p0, P, log_e
 
 
 def _flush(x: torch.Tensor, tiny: float = 1e-150) -> torch.Tensor:

@@ -18,6 +18,7 @@ from typing import Callable, Literal
 import torch
 from torch.nn import functional as F
 
+from .diagnostics import on_centres
 from .grid_em import GridEMConfig, GridFit, fit_grid_em
 from .model import N_ACTIONS, OBS_DIM, DelipModel
 
@@ -170,7 +171,7 @@ def initialize_from_grid_em(
             sleep = fit_guide(model, guide, act, config.sleep_steps, config.batch_size, config.sleep_lr,
                               with_rewards=rewards is not None, on_step=on_step)
     t3 = time.perf_counter()
-    doors = _on_centres(fit.grid, fit.o_map[:, 2]) if fit.o_map.shape[1] > 2 else []
+    doors = on_centres(fit.grid.numpy(), fit.o_map[:, 2].numpy()) if fit.o_map.shape[1] > 2 else []
     report = {
         "method": "grid-em",
         "episodes": n,
@@ -193,10 +194,3 @@ def _bar(progress: bool, total: int, desc: str):
     from tqdm.auto import tqdm
 
     return tqdm(total=total, desc=desc, dynamic_ncols=True, disable=not progress)
-
-
-def _on_centres(grid: torch.Tensor, signal: torch.Tensor, threshold: float = 0.5) -> list:
-    """Centres of the grid's runs with ``signal > threshold``."""
-    from .diagnostics import on_regions
-
-    return [round(0.5 * (a + b), 2) for a, b in on_regions(grid.numpy(), signal.numpy(), threshold)]

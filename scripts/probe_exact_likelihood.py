@@ -24,8 +24,8 @@ import torch
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
 from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, align, count_doors
-from delip_pyro.grid_hmm import forward, move_matrices, resolvable_scale
-from delip_pyro.model import N_ACTIONS, DelipModel, ModelConfig
+from delip_pyro.grid_hmm import forward, model_on_grid, move_matrices, resolvable_scale
+from delip_pyro.model import DelipModel, ModelConfig
 from delip_pyro.training import data_tensors
 
 
@@ -33,22 +33,7 @@ def grid_filter(model: DelipModel, grid: torch.Tensor, obs, act, rew=None, tempe
     """Exact ``log p(o, r | a)`` per trajectory ``[B]`` and filtering means ``[B, T]`` of a 1-D model
     on ``grid [G]``; ``obs [B, T, 3]``, ``act [B, T]``, ``rew [B, T]`` or None. ``temperature`` < 1
     weighs the observations and rewards by it (deterministic annealing: a flatter posterior)."""
-    G = len(grid)
-    g = grid[:, None]
-    loc0, scale0 = model.prior_params()
-    log_p0 = torch.log_softmax(torch.distributions.Normal(loc0, scale0).log_prob(g).sum(-1), 0)
-    mats = []
-    for a in range(N_ACTIONS):
-        loc, scale = model.transition_params(g, torch.full((G,), a))
-        scale = resolvable_scale(grid, scale)
-        mats.append(torch.softmax(torch.distributions.Normal(loc, scale).log_prob(grid[None, :]), dim=1))
-    P = torch.stack(mats)  # [A, G, G]
-    o_loc, o_scale = model.observation_params(g)
-    log_e = torch.distributions.Normal(o_loc, o_scale).log_prob(obs[:, :, None, :]).sum(-1)  # [B, T, G]
-    if rew is not None:
-        r_loc, r_scale = model.reward_params(g.repeat(N_ACTIONS, 1), torch.arange(N_ACTIONS).repeat_interleave(G))
-        r_loc, r_scale = r_loc.view(N_ACTIONS, G), r_scale.view(N_ACTIONS, G)
-        log_e = log_e + torch.distributions.Normal(r_loc[act], r_scale[act]).log_prob(rew[..., None])
+    log_p0, P, log_e = model_on_grid(model, grid, obs, act, rew)
     total, alpha = forward(log_p0, P, temperature * log_e, act)
     return total, alpha @ grid
 
@@ -68,7 +53,7 @@ def true_signals_log_likelihood(data, grid: torch.Tensor, log_var: float = -3.0)
     scale = resolvable_scale(grid, sd)
     P = move_matrices(grid, (-env.step_size, env.step_size, 0.0), scale)
     o_mean = torch.as_tensor(pomdp.signal_means(x), dtype=torch.float32)
-    r_mean = torch.as_tensor(np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(N_ACTIONS)]), dtype=torch.float32)
+    r_mean = torch.as_tensor(pomdp.reward_table(x).T, dtype=torch.float32)
     log_e = torch.distributions.Normal(o_mean, sd).log_prob(obs[:, :, None, :]).sum(-1)
     log_e = log_e + torch.distributions.Normal(r_mean[act], sd).log_prob(rew[..., None])
     return float(forward(log_p0, P, log_e, act)[0].mean() / act.shape[1])

@@ -33,16 +33,11 @@ import torch
 
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
-from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, align, count_doors, goal_reward_peaks, on_regions
+from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, align, count_doors, goal_reward_peaks, on_centres
 from delip_pyro.envs import DoorsPOMDP
 from delip_pyro.grid_em import GridEMConfig, emission_log_density, fit_grid_em, wall_anchored_maps
 from delip_pyro.grid_hmm import move_matrices, resolvable_scale, smooth
 from delip_pyro.training import data_tensors
-
-
-def door_regions(grid: np.ndarray, signal: np.ndarray, threshold: float = 0.5) -> list:
-    """Centres of the grid's runs with ``signal > threshold``."""
-    return [round(0.5 * (a + b), 2) for a, b in on_regions(grid, signal, threshold)]
 
 
 def em_config(args) -> GridEMConfig:
@@ -131,7 +126,7 @@ def main(argv=None) -> int:
     def task_maps(x: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         x = np.clip(x, env.x_min, env.x_max)
         return (torch.as_tensor(pomdp.signal_means(x), dtype=dtype),
-                torch.as_tensor(np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(3)], 1), dtype=dtype))
+                torch.as_tensor(pomdp.reward_table(x), dtype=dtype))
 
     true_o, true_r = task_maps(grid.numpy())
     start_maps = task_maps((grid.numpy() - args.init_shift) / args.init_scale)
@@ -157,12 +152,12 @@ def main(argv=None) -> int:
         "seed": args.seed, "version": __version__, "config": vars(args),
         "train_log_likelihood_per_step": history,
         "restarts": [{"init_seed": f["init_seed"], "train_log_likelihood_per_step": f["final_ll"], "moves": list(f["moves"]),
-                      "doors_along_latent": door_regions(grid.numpy(), f["o_map"][:, 2].numpy())} for f in fits],
+                      "doors_along_latent": on_centres(grid.numpy(), f["o_map"][:, 2].numpy())} for f in fits],
         "chosen_init_seed": best["init_seed"],
         "heldout_log_likelihood_per_step": float(ll_fit.mean() / T),
         "true_signals_log_likelihood_per_step": float(ll_true.mean() / T),
         "moves_left_right_open": list(moves),
-        "doors_along_latent": door_regions(grid.numpy(), o_map[:, 2].numpy()),
+        "doors_along_latent": on_centres(grid.numpy(), o_map[:, 2].numpy()),
         "left_wall_below": float(grid[o_map[:, 0] > 0.5].max()) if bool((o_map[:, 0] > 0.5).any()) else None,
         "right_wall_above": float(grid[o_map[:, 1] > 0.5].min()) if bool((o_map[:, 1] > 0.5).any()) else None,
         "alignment": {"r2_position_on_latent": al.r2, "slope": al.slope, "intercept": al.intercept},

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from delip_pyro.data import collect_random
-from delip_pyro.diagnostics import on_regions
+from delip_pyro.diagnostics import on_centres
 from delip_pyro.envs import DoorsPOMDP
 from delip_pyro.grid_em import GridEMConfig, GridEMError, emission_log_density, fit_grid_em, wall_anchored_maps
 from delip_pyro.training import data_tensors
@@ -21,8 +21,7 @@ def _tensors(data):
 def _task_maps(grid: torch.Tensor, env) -> tuple[torch.Tensor, torch.Tensor]:
     pomdp = DoorsPOMDP(env)
     x = np.clip(grid.numpy(), env.x_min, env.x_max)
-    r = np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(3)], 1)
-    return torch.as_tensor(pomdp.signal_means(x), dtype=D64), torch.as_tensor(r, dtype=D64)
+    return torch.as_tensor(pomdp.signal_means(x), dtype=D64), torch.as_tensor(pomdp.reward_table(x), dtype=D64)
 
 
 def _log_p0(grid):
@@ -63,7 +62,7 @@ def test_wall_anchored_maps_place_the_four_doors(walls_data):
     grid = config.grid()
     o_map, r_map, distance = wall_anchored_maps(obs, act, rew, (-1.0, 1.0, 0.0), grid, obs.reshape(-1, 3).mean(0), rew.mean(), config)
     assert 26 <= distance <= 31  # the walls' signals end 28 apart
-    centres = [0.5 * (a + b) for a, b in on_regions(grid.numpy(), o_map[:, 2].numpy(), 0.5)]
+    centres = on_centres(grid.numpy(), o_map[:, 2].numpy())
     assert len(centres) == 4
     assert np.allclose(sorted(centres), sorted(walls_data.env_config.doors), atol=1.5)
     goal = walls_data.env_config.doors[walls_data.env_config.goal_door]
@@ -94,7 +93,7 @@ def test_em_never_lowers_the_likelihood_and_stays_at_the_truth():
     grid = config.grid()
     fit = fit_grid_em(obs, act, rew, _log_p0(grid), config, moves=(-1.0, 1.0, 0.0), start_maps=_task_maps(grid, data.env_config))
     assert all(b >= a - 1e-6 for a, b in zip(fit.history, fit.history[1:]))
-    centres = [0.5 * (a + b) for a, b in on_regions(grid.numpy(), fit.o_map[:, 2].numpy(), 0.5)]
+    centres = on_centres(grid.numpy(), fit.o_map[:, 2].numpy())
     assert np.allclose(sorted(centres), sorted(data.env_config.doors), atol=1.0)
     assert fit.moves == (-1.0, 1.0, 0.0) and fit.occupancy.sum() == pytest.approx(obs.shape[0] * obs.shape[1])
 

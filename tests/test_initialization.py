@@ -19,9 +19,8 @@ def _true_fit(env) -> GridFit:
     grid = GridEMConfig().grid()
     pomdp = DoorsPOMDP(env)
     x = np.clip(grid.numpy(), env.x_min, env.x_max)
-    r = np.stack([pomdp.reward(x, np.full(len(x), a)) for a in range(3)], 1)
     o = torch.as_tensor(pomdp.signal_means(x), dtype=torch.float64)
-    return GridFit(grid, o, torch.as_tensor(r, dtype=torch.float64), (-1.0, 1.0, 0.0), torch.ones(len(grid)), [], 0.0, 28.0)
+    return GridFit(grid, o, torch.as_tensor(pomdp.reward_table(x), dtype=torch.float64), (-1.0, 1.0, 0.0), torch.ones(len(grid)), [], 0.0, 28.0)
 
 
 @pytest.mark.parametrize("latent_dim", [1, 2])

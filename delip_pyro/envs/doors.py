@@ -123,6 +123,12 @@ class DoorsPOMDP:
         r = np.where((a == RIGHT) & (x + c.step_size > c.x_max), c.wall_penalty, r)
         return r
 
+    def reward_table(self, x: np.ndarray) -> np.ndarray:
+        """The reward of every action at positions ``x [n]`` -> ``[n, 3]`` (left, right, open): with
+        :meth:`signal_means`, the task's maps along a grid, which diagnostics and probes compare with."""
+        x = np.asarray(x, dtype=np.float64)
+        return np.stack([self.reward(x, np.full(x.shape, a)) for a in (LEFT, RIGHT, OPEN)], axis=-1)
+
     def transition(self, x: np.ndarray, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Sample next positions ``x' [n]`` for actions ``a [n]``."""
         c = self.config
