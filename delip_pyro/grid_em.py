@@ -11,6 +11,7 @@ from the two landmark signals (the walls), once EM has found the moves, finds th
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass
 from typing import Callable, Literal
 
@@ -56,9 +57,8 @@ class GridEMConfig:
         for name in ("half_width", "anchor_bin"):
             if not getattr(self, name) > 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("iters",):
-            if getattr(self, name) < 1:
-                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.iters < 1:
+            problems.append(f"iters must be >= 1, got {self.iters}")
         for name in ("walls_at", "freeze_moves", "smooth_iters", "min_anchor_overlap"):
             if getattr(self, name) < 0:
                 problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -244,8 +244,6 @@ def fit_grid_em(
     action (with ``learn_moves``, where they start; None: random); ``start_maps`` replace the configured start;
     ``episodes_at(it)`` may choose a mask ``[B]`` of the episodes each iteration fits; ``log`` gets
     a line per iteration, ``on_iteration(it, log-likelihood per step, moves)`` a call."""
-    import time
-
     config = config or GridEMConfig()
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(seed)

@@ -28,6 +28,15 @@ def _log_p0(grid):
     return torch.log_softmax(torch.distributions.Normal(0.0, 5.0).log_prob(grid), 0)
 
 
+def _fit_from_the_task_maps(episodes: int, seed: int, config: GridEMConfig, moves):
+    """``(data, grid, fit)``: grid EM on fresh episodes, started at the task's own maps."""
+    data = collect_random(episodes, seed=seed)
+    obs, act, rew = _tensors(data)
+    grid = config.grid()
+    fit = fit_grid_em(obs, act, rew, _log_p0(grid), config, moves=moves, start_maps=_task_maps(grid, data.env_config))
+    return data, grid, fit
+
+
 @pytest.fixture(scope="module")
 def walls_data():
     return collect_random(600, seed=2)
@@ -87,24 +96,18 @@ def test_wall_anchored_maps_need_episodes_that_see_the_walls():
 
 
 def test_em_never_lowers_the_likelihood_and_stays_at_the_truth():
-    data = collect_random(150, seed=0)
-    obs, act, rew = _tensors(data)
     config = GridEMConfig(learn_moves=False, iters=3, walls_at=0, smooth_start=0.0, clip=15.0)
-    grid = config.grid()
-    fit = fit_grid_em(obs, act, rew, _log_p0(grid), config, moves=(-1.0, 1.0, 0.0), start_maps=_task_maps(grid, data.env_config))
+    data, grid, fit = _fit_from_the_task_maps(150, 0, config, moves=(-1.0, 1.0, 0.0))
     assert all(b >= a - 1e-6 for a, b in zip(fit.history, fit.history[1:]))
     centres = on_centres(grid.numpy(), fit.o_map[:, 2].numpy())
     assert np.allclose(sorted(centres), sorted(data.env_config.doors), atol=1.0)
-    assert fit.moves == (-1.0, 1.0, 0.0) and fit.occupancy.sum() == pytest.approx(obs.shape[0] * obs.shape[1])
+    assert fit.moves == (-1.0, 1.0, 0.0) and fit.occupancy.sum() == pytest.approx(data.actions.size)
 
 
 def test_em_learns_the_moves_around_a_good_map():
     # the moves' M-step: from wrong shifts, with the maps at the task's, left/right/open come out -1/+1/0
-    data = collect_random(300, seed=3)
-    obs, act, rew = _tensors(data)
     config = GridEMConfig(learn_moves=True, freeze_moves=0, iters=20, walls_at=0, smooth_start=0.0)
-    grid = config.grid()
-    fit = fit_grid_em(obs, act, rew, _log_p0(grid), config, moves=(-0.6, 0.5, 0.3), start_maps=_task_maps(grid, data.env_config))
+    _, _, fit = _fit_from_the_task_maps(300, 3, config, moves=(-0.6, 0.5, 0.3))
     assert np.allclose(fit.moves, (-1.0, 1.0, 0.0), atol=0.2)
 
 
