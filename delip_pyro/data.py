@@ -1,4 +1,5 @@
-"""Trajectory data: random-policy collection, the dataset file format, balanced mini-batches.
+"""Trajectory data: random-policy collection, the dataset file format, balanced mini-batches, and
+the tensor view of a dataset that model learning reads (torch is imported only by :func:`data_tensors`).
 
 A trajectory holds, per step ``t``: the observation ``o_t`` seen before acting, the action
 ``a_t`` and the reward ``r_t`` it earned, and (for diagnostics only, never for learning) the
@@ -306,6 +307,18 @@ class BalancedBatchSampler:
 
     def load_state_dict(self, state: dict) -> None:
         self.rng.bit_generator.state = state["rng"]
+
+
+def data_tensors(data: TrajectoryDataset, device="cpu", with_rewards: bool = True):
+    """``(observations [N, T, K], actions [N, T] long, rewards [N, T] or None)`` as torch tensors."""
+    import torch
+
+    obs = torch.as_tensor(data.observations, dtype=torch.float32, device=device)
+    act = torch.as_tensor(data.actions, dtype=torch.long, device=device)
+    rew = None
+    if with_rewards and data.rewards is not None:
+        rew = torch.as_tensor(data.rewards, dtype=torch.float32, device=device)
+    return obs, act, rew
 
 
 def quantise_returns(returns: np.ndarray, n_bins: int) -> np.ndarray:

@@ -19,15 +19,14 @@ from pyro import poutine
 from pyro.poutine.util import site_is_subsample
 
 from . import __version__
-from .data import TrajectoryDataset
+from .data import TrajectoryDataset, data_tensors
+from .diagnostics.alignment import align
 from .envs import SIGNAL_NAMES
 from .io import atomic_path
 
 
 def _tensors(data: TrajectoryDataset, episodes):
     """The chosen episodes' indices and their ``(observations, actions, rewards)`` tensors."""
-    from .training import data_tensors
-
     idx = np.arange(data.n_episodes) if episodes is None else np.asarray(episodes)
     return (idx, *data_tensors(data.subset(idx)))
 
@@ -120,8 +119,6 @@ def position_map(idata: az.InferenceData) -> tuple[np.ndarray, float]:
     The latent is identified only up to a transformation; this is the diagnostic's monotone
     (affine) alignment, used for plots. Returns ``(coef [D + 1], r2)``, ``position ~ [s, 1] @ coef``.
     """
-    from .diagnostics import align
-
     s = idata.posterior["latent_path"].mean(("chain", "draw")).values  # [episode, time, latent]
     al = align(s, idata.constant_data["positions"].values, "affine")
     return np.asarray(al.position_coef), al.r2

@@ -20,12 +20,14 @@ import numpy as np
 import torch
 
 from delip_pyro import __version__
-from delip_pyro.baselines.drqn import DRQNConfig, DRQNNetwork, td_loss
-from delip_pyro.baselines.drqn_agent import DRQNAgent, evaluate_batched
-from delip_pyro.baselines.drqn_train import pretrained_body, train_stage
+from delip_pyro.baselines.drqn.agent import DRQNAgent
+from delip_pyro.baselines.drqn.network import DRQNConfig, DRQNNetwork, td_loss
+from delip_pyro.baselines.drqn.train import pretrained_body, train_stage
 from delip_pyro.config import add_dataclass_arguments, dataclass_from_arguments
 from delip_pyro.data import collect_random
+from delip_pyro.evaluation import evaluate_agent
 from delip_pyro.io import atomic_write_json, run_metadata
+from delip_pyro.planning.agents import RandomAgent
 
 
 def seconds_per_update(config: DRQNConfig, repeats: int = 20) -> float:
@@ -49,36 +51,23 @@ def seconds_per_update(config: DRQNConfig, repeats: int = 20) -> float:
 
 
 def evaluate(network: DRQNNetwork, config: DRQNConfig, episodes: int, seed: int) -> dict:
-    """The greedy DRQN and the random agent through the shared loop (or the batched one if absent)."""
-    out = {}
-    batched = evaluate_batched(network, episodes, seed, prev_action_reward=config.prev_action_reward)
-    rnd_b = evaluate_batched(None, episodes, seed)
-    out["batched"] = {k: batched[k] for k in ("mean_return", "stderr_return", "mean_regret",
-                                               "mean_full_information_return")}
-    out["batched_random"] = {k: rnd_b[k] for k in ("mean_return", "stderr_return", "mean_regret")}
-    try:
-        from delip_pyro.agents import RandomAgent
-        from delip_pyro.evaluation import evaluate_agent
-    except ImportError as e:
-        print(f"(shared evaluation loop unavailable: {e}; batched figures only)")
-        return out
+    """The greedy DRQN and the random agent on the same episodes, through the evaluation loop."""
     agent = DRQNAgent(network, config.prev_action_reward)
     keys = ("mean_return", "stderr_return", "mean_regret", "stderr_regret", "seconds_per_step")
     res = evaluate_agent(agent, episodes, seed, progress=False)
     rnd = evaluate_agent(RandomAgent(), episodes, seed, progress=False)
-    out["shared"] = {k: res[k] for k in keys}
-    out["shared"]["mean_full_information_return"] = float(np.mean([r["full_information_return"] for r in res["per_episode"]]))
-    out["shared_random"] = {k: rnd[k] for k in keys}
+    out = {"drqn": {k: res[k] for k in keys}, "random": {k: rnd[k] for k in keys}}
+    out["drqn"]["mean_full_information_return"] = float(np.mean([r["full_information_return"] for r in res["per_episode"]]))
     return out
 
 
 def report(name: str, train_s: float, epochs: int, ev: dict) -> None:
-    src, rsrc = ("shared", "shared_random") if "shared" in ev else ("batched", "batched_random")
-    d, r = ev[src], ev[rsrc]
+    """Print a mode's training time and its evaluation beside the random agent's."""
+    d, r = ev["drqn"], ev["random"]
     print(f"{name}: trained {epochs} epochs in {train_s:.1f} s ({train_s / max(1, epochs) * 1e3:.1f} ms/epoch)")
     print(f"{name}: DRQN mean return {d['mean_return']:.2f} +- {d['stderr_return']:.2f}, mean regret "
           f"{d['mean_regret']:.2f}; random agent {r['mean_return']:.2f} +- {r['stderr_return']:.2f}; "
-          f"full-information {d['mean_full_information_return']:.2f}  [{src} evaluation loop]")
+          f"full-information {d['mean_full_information_return']:.2f}")
 
 
 def main(argv=None) -> int:

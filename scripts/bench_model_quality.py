@@ -1,6 +1,6 @@
 """The model-quality target: Full-Env on 8,000 random-policy episodes, per seed: doors found, goal
 reward found, minutes. Each seed collects its own data, trains within a wall-clock budget and is
-scored on fresh held-out episodes by ``delip_pyro.diagnostics.evaluate_model``.
+scored on fresh held-out episodes by ``delip_pyro.diagnostics.quality.evaluate_model``.
 
     flock /tmp/delip-bench.lock python scripts/bench_model_quality.py --seeds 0 1 2 3 4 --budget-s 900 --out runs/quality
 
@@ -20,13 +20,15 @@ from pathlib import Path
 import torch
 
 from delip_pyro.data import collect_random
-from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model, plot_diagnostic
-from delip_pyro.grid_em import GridEMConfig
-from delip_pyro.guide import GuideConfig
-from delip_pyro.initialization import InitConfig
+from delip_pyro.diagnostics.plots import plot_diagnostic
+from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model
+from delip_pyro.inference.guide import GuideConfig
+from delip_pyro.inference.init.grid_em import GridEMConfig
+from delip_pyro.inference.init.start import InitConfig
+from delip_pyro.inference.loading import load_model_and_guide
+from delip_pyro.inference.model import ModelConfig
+from delip_pyro.inference.training import TrainConfig, Trainer
 from delip_pyro.io import atomic_write_json, run_metadata
-from delip_pyro.model import ModelConfig
-from delip_pyro.training import TrainConfig, Trainer, load_model_and_guide
 
 
 def main(argv=None) -> int:

@@ -21,13 +21,14 @@ import time
 
 import numpy as np
 
-from delip_pyro.agents import DELIPAgent, OracleAgent
 from delip_pyro.envs import DoorsConfig, DoorsPOMDP, RobotDoorsEnv
 from delip_pyro.evaluation import episode_seeds, evaluate_agent
-from delip_pyro.filtering import FilterConfig
 from delip_pyro.io import atomic_write_json, run_metadata
-from delip_pyro.learned_simulator import DoorsReferenceModel, LearnedSimulator
 from delip_pyro.planning import POMCP, POMCPConfig
+from delip_pyro.planning.agents import DELIPAgent, OracleAgent
+from delip_pyro.planning.filtering import FilterConfig
+from delip_pyro.planning.learned_simulator import LearnedSimulator
+from delip_pyro.testing import DoorsReferenceModel
 
 
 # --- the doors task written for pomdp_py ------------------------------------------------------
@@ -217,7 +218,7 @@ def main(argv=None) -> int:
           f"mean return {ours['mean_return']:.2f} +- {ours['stderr_return']:.2f}, regret {ours['mean_regret']:.2f}")
 
     if args.model:
-        from delip_pyro.training import load_model
+        from delip_pyro.inference.loading import load_model
 
         model, model_name = load_model(args.model), args.model
     else:

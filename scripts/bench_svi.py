@@ -19,9 +19,10 @@ from pyro.infer import SVI, JitTrace_ELBO, Trace_ELBO
 from pyro.optim import ClippedAdam
 
 from delip_pyro.data import BalancedBatchSampler, collect_random
-from delip_pyro.guide import GuideConfig
-from delip_pyro.model import ModelConfig
-from delip_pyro.training import build, data_tensors
+from delip_pyro.data import data_tensors
+from delip_pyro.inference.guide import GuideConfig
+from delip_pyro.inference.loading import build
+from delip_pyro.inference.model import ModelConfig
 
 
 def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoch: bool, seed: int) -> dict:

@@ -23,10 +23,12 @@ import torch
 
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
-from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, align, count_doors
-from delip_pyro.grid_hmm import forward, model_on_grid, move_matrices, resolvable_scale
-from delip_pyro.model import DelipModel, ModelConfig
-from delip_pyro.training import data_tensors
+from delip_pyro.data import data_tensors
+from delip_pyro.diagnostics.alignment import align
+from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET
+from delip_pyro.diagnostics.regions import count_doors
+from delip_pyro.inference.init.grid_hmm import forward, model_on_grid, move_matrices, resolvable_scale
+from delip_pyro.inference.model import DelipModel, ModelConfig
 
 
 def grid_filter(model: DelipModel, grid: torch.Tensor, obs, act, rew=None, temperature: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:

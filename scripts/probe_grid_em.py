@@ -33,11 +33,13 @@ import torch
 
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
-from delip_pyro.diagnostics import HELDOUT_SEED_OFFSET, align, count_doors, goal_reward_peaks, on_centres
+from delip_pyro.data import data_tensors
+from delip_pyro.diagnostics.alignment import align
+from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET
+from delip_pyro.diagnostics.regions import count_doors, goal_reward_peaks, on_centres
 from delip_pyro.envs import DoorsPOMDP
-from delip_pyro.grid_em import GridEMConfig, emission_log_density, fit_grid_em, wall_anchored_maps
-from delip_pyro.grid_hmm import move_matrices, resolvable_scale, smooth
-from delip_pyro.training import data_tensors
+from delip_pyro.inference.init.grid_em import GridEMConfig, emission_log_density, fit_grid_em, wall_anchored_maps
+from delip_pyro.inference.init.grid_hmm import move_matrices, resolvable_scale, smooth
 
 
 def em_config(args) -> GridEMConfig:
@@ -50,7 +52,7 @@ def em_config(args) -> GridEMConfig:
 
 
 def fit_em(args, obs, act, rew, grid, log_p0, start_maps, true_moves, init_seed: int) -> dict:
-    """One EM run from one initialisation (:func:`delip_pyro.grid_em.fit_grid_em`), with this
+    """One EM run from one initialisation (:func:`delip_pyro.inference.init.grid_em.fit_grid_em`), with this
     probe's starts (the truth; the walls, anchored with the task's moves) and episode schedules."""
     config = em_config(args)
     prior_o, prior_r = obs.reshape(-1, 3).mean(0), rew.mean()

@@ -23,13 +23,14 @@ from pyro.infer import Trace_ELBO
 
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
-from delip_pyro.diagnostics import fit_reference_model
-from delip_pyro.filtering import FilterConfig, ParticleFilter
-from delip_pyro.guide import GuideConfig
-from delip_pyro.model import ModelConfig
+from delip_pyro.inference.guide import GuideConfig
+from delip_pyro.inference.loading import build
+from delip_pyro.inference.model import ModelConfig
+from delip_pyro.inference.objectives import sleep_term
+from delip_pyro.planning.filtering import FilterConfig, ParticleFilter
+from delip_pyro.planning.simulator import OracleSimulator
 from delip_pyro.posterior import posterior_inference_data
-from delip_pyro.simulator import OracleSimulator
-from delip_pyro.training import build, sleep_term
+from delip_pyro.testing import fit_reference_model
 
 
 def main(argv=None) -> int:

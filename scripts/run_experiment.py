@@ -3,7 +3,7 @@
     python scripts/run_experiment.py --preset quick --out runs/quick
 """
 
-from delip_pyro.experiments.command import main
+from delip_pyro.cli.experiment import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

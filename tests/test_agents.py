@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from delip_pyro.agents import Agent, DELIPAgent, OracleAgent, POMCPAgent, RandomAgent
 from delip_pyro.envs import DoorsConfig, DoorsPOMDP, RobotDoorsEnv
 from delip_pyro.evaluation import evaluate_agent, run_episode
-from delip_pyro.filtering import FilterConfig
-from delip_pyro.learned_simulator import DoorsReferenceModel
 from delip_pyro.planning import POMCPConfig
+from delip_pyro.planning.agents import Agent, DELIPAgent, OracleAgent, POMCPAgent, RandomAgent
+from delip_pyro.planning.filtering import FilterConfig
+from delip_pyro.testing import DoorsReferenceModel
 
 SHORT = DoorsConfig(horizon=25)
 SMALL = POMCPConfig(simulations=300)

@@ -8,7 +8,9 @@ import torch
 
 from delip_pyro.cli import main
 from delip_pyro.data import collect_random
-from delip_pyro.diagnostics import align, count_doors, k_step_accuracy
+from delip_pyro.diagnostics.alignment import align
+from delip_pyro.diagnostics.quality import k_step_accuracy
+from delip_pyro.diagnostics.regions import count_doors
 from delip_pyro.envs import DoorsConfig, DoorsPOMDP
 
 X = np.round(np.arange(-15, 15 + 1e-9, 0.1), 6)
@@ -105,7 +107,7 @@ def test_a_wide_blur_near_a_door_is_not_a_door():
 
 
 def test_alignment_maps_latents_back_to_positions():
-    from delip_pyro.diagnostics import align
+    from delip_pyro.diagnostics.alignment import align
 
     rng = np.random.default_rng(0)
     x = rng.uniform(-15, 15, size=(20, 50))
@@ -116,10 +118,10 @@ def test_alignment_maps_latents_back_to_positions():
 
 
 def test_reference_model_matches_the_true_signals_and_refuses_other_models():
-    from delip_pyro.diagnostics import fit_reference_model
-    from delip_pyro.guide import GuideConfig
-    from delip_pyro.model import ModelConfig
-    from delip_pyro.training import build
+    from delip_pyro.inference.guide import GuideConfig
+    from delip_pyro.inference.loading import build
+    from delip_pyro.inference.model import ModelConfig
+    from delip_pyro.testing import fit_reference_model
 
     data = collect_random(200, seed=0, n_steps=30)
     model, _ = build(ModelConfig(latent_dim=1, hidden_dim=32), GuideConfig())
@@ -135,10 +137,12 @@ def test_reference_model_matches_the_true_signals_and_refuses_other_models():
 def test_exact_states_judge_the_model_apart_from_its_guide():
     # a known-good 1-D model with an untrained guide: the guide's states say nothing about position,
     # the model's own exact posterior does, and its log-likelihood bounds the ELBO from above
-    from delip_pyro.diagnostics import DiagnosticConfig, evaluate_model, exact_state_means, fit_reference_model
-    from delip_pyro.guide import GuideConfig
-    from delip_pyro.model import ModelConfig
-    from delip_pyro.training import build, data_tensors
+    from delip_pyro.data import data_tensors
+    from delip_pyro.diagnostics.quality import DiagnosticConfig, evaluate_model, exact_state_means
+    from delip_pyro.inference.guide import GuideConfig
+    from delip_pyro.inference.loading import build
+    from delip_pyro.inference.model import ModelConfig
+    from delip_pyro.testing import fit_reference_model
 
     data = collect_random(200, seed=0, n_steps=30)
     model, guide = build(ModelConfig(latent_dim=1, hidden_dim=32), GuideConfig())

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from delip_pyro.baselines.drqn import (
+from delip_pyro.baselines.drqn.agent import DRQNAgent, evaluate_batched
+from delip_pyro.baselines.drqn.network import (
     AUX_HEADS,
     DRQNConfig,
     DRQNNetwork,
@@ -15,12 +16,12 @@ from delip_pyro.baselines.drqn import (
     build_inputs,
     td_loss,
 )
-from delip_pyro.baselines.drqn_agent import DRQNAgent, evaluate_batched
-from delip_pyro.baselines.drqn_train import TrainingError, pretrained_body, stage_data, train_stage
+from delip_pyro.baselines.drqn.train import pretrained_body, stage_data, train_stage
 from delip_pyro.checkpoint import CheckpointError, save_checkpoint
 from delip_pyro.cli import main as delip
 from delip_pyro.data import TrajectoryDataset, collect_random
 from delip_pyro.envs import LEFT, OPEN, RIGHT, SIGNAL_NAMES, DoorsConfig
+from delip_pyro.errors import TrainingError
 
 torch.set_num_threads(1)
 FAST = dict(hidden=16, lstm_hidden=16, eval_every=10, checkpoint_every=10)
@@ -295,6 +296,24 @@ def test_batched_evaluation_meets_the_same_episodes_for_every_policy():
     assert greedy["mean_full_information_return"] == rnd["mean_full_information_return"]
     assert np.allclose(rnd["regrets"] + rnd["returns"], greedy["regrets"] + greedy["returns"])
     assert evaluate_batched(None, 8, seed=4)["mean_return"] == rnd["mean_return"]
+
+
+def test_batched_evaluation_gives_the_evaluation_loops_numbers():
+    from delip_pyro.evaluation import evaluate_agent
+    from delip_pyro.planning.agents import RandomAgent
+
+    torch.manual_seed(1)
+    net = DRQNNetwork(7, hidden=16, lstm_hidden=16)
+    with torch.no_grad():  # large weights: Q-values that react to the inputs, so the actions vary
+        for p in net.parameters():
+            p.normal_(0.0, 1.0)
+    for agent, network in ((DRQNAgent(net), net), (RandomAgent(), None)):
+        loop = evaluate_agent(agent, 6, 9, progress=False)
+        fast = evaluate_batched(network, 6, 9)
+        assert fast["returns"].tolist() == loop["returns"] and fast["regrets"].tolist() == loop["regrets"]
+        counts = [r["action_counts"] for r in loop["per_episode"]]
+        assert fast["action_counts"].tolist() == counts
+        assert len({tuple(c) for c in counts}) > 1  # the episodes differ, so matching them means something
 
 
 def test_cli_full_env_rewards_only_and_plan(tmp_path, capsys):

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from delip_pyro.experiments.command import main
+from delip_pyro.cli.experiment import main
 from delip_pyro.experiments.methods import ExperimentConfig, preset
 from delip_pyro.experiments.summary import read_results
 

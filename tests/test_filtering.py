@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from delip_pyro.envs import DoorsConfig, RobotDoorsEnv
-from delip_pyro.filtering import FilterConfig, FilterDegeneracyWarning, ParticleFilter, systematic_resample
-from delip_pyro.learned_simulator import DoorsReferenceModel, LearnedSimulator
-from delip_pyro.simulator import OracleSimulator
+from delip_pyro.planning.filtering import FilterConfig, FilterDegeneracyWarning, ParticleFilter, systematic_resample
+from delip_pyro.planning.learned_simulator import LearnedSimulator
+from delip_pyro.planning.simulator import OracleSimulator
+from delip_pyro.testing import DoorsReferenceModel
 
 
 def _track(sim, start, actions, seed=0, config=None):

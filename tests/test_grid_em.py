@@ -5,10 +5,16 @@ import pytest
 import torch
 
 from delip_pyro.data import collect_random
-from delip_pyro.diagnostics import on_centres
+from delip_pyro.data import data_tensors
+from delip_pyro.diagnostics.regions import on_centres
 from delip_pyro.envs import DoorsPOMDP
-from delip_pyro.grid_em import GridEMConfig, GridEMError, emission_log_density, fit_grid_em, wall_anchored_maps
-from delip_pyro.training import data_tensors
+from delip_pyro.inference.init.grid_em import (
+    GridEMConfig,
+    GridEMError,
+    emission_log_density,
+    fit_grid_em,
+    wall_anchored_maps,
+)
 
 D64 = torch.float64
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-from delip_pyro.grid_hmm import forward, move_matrices, smooth
+from delip_pyro.inference.init.grid_hmm import forward, move_matrices, smooth
 
 ROOT = Path(__file__).resolve().parents[1]
 

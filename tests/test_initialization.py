@@ -8,11 +8,12 @@ from delip_pyro.checkpoint import load_checkpoint
 from delip_pyro.cli import main as cli_main
 from delip_pyro.data import collect_random
 from delip_pyro.envs import DoorsPOMDP
-from delip_pyro.grid_em import GridEMConfig, GridFit
-from delip_pyro.guide import GuideConfig
-from delip_pyro.initialization import InitConfig, InitializationError, regress_maps, set_transition
-from delip_pyro.model import DelipModel, ModelConfig
-from delip_pyro.training import TrainConfig, Trainer, TrainingError
+from delip_pyro.errors import TrainingError
+from delip_pyro.inference.guide import GuideConfig
+from delip_pyro.inference.init.grid_em import GridEMConfig, GridFit
+from delip_pyro.inference.init.start import InitConfig, InitializationError, regress_maps, set_transition
+from delip_pyro.inference.model import DelipModel, ModelConfig
+from delip_pyro.inference.training import TrainConfig, Trainer
 
 
 def _true_fit(env) -> GridFit:

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from delip_pyro.mixture import MixtureOfDiagNormals
+from delip_pyro.inference.mixture import MixtureOfDiagNormals
 
 
 def _params(D, K=4, seed=0):

@@ -8,9 +8,10 @@ import torch
 from pyro import poutine
 
 from delip_pyro.data import collect_random
-from delip_pyro.guide import GuideConfig
-from delip_pyro.model import ModelConfig
-from delip_pyro.training import build, data_tensors
+from delip_pyro.data import data_tensors
+from delip_pyro.inference.guide import GuideConfig
+from delip_pyro.inference.loading import build
+from delip_pyro.inference.model import ModelConfig
 
 
 @pytest.fixture(scope="module")
@@ -105,12 +106,12 @@ def test_a_fitted_model_loads_and_runs_without_pyro(tmp_path):
     import sys
 
     from delip_pyro.checkpoint import save_checkpoint
-    from delip_pyro.model import DelipModel
+    from delip_pyro.inference.model import DelipModel
 
     m = DelipModel(ModelConfig(latent_dim=2))
     save_checkpoint(tmp_path / "m.pt", "delip-model", {"model_config": m.config.to_dict(), "model_state": m.state_dict()})
     code = (
-        "import sys, torch; from delip_pyro.model import load_model; m = load_model(sys.argv[1]);"
+        "import sys, torch; from delip_pyro.inference.loading import load_model; m = load_model(sys.argv[1]);"
         "loc, scale = m.transition_params(torch.zeros(3, 2), torch.tensor([0, 1, 2]));"
         "assert loc.shape == (3, 2) and not m.training; assert 'pyro' not in sys.modules, 'pyro was imported'"
     )

@@ -5,7 +5,7 @@ import pytest
 
 from delip_pyro.planning import POMCP, POMCPConfig
 from delip_pyro.planning import _kernels as K
-from delip_pyro.simulator import OracleSimulator
+from delip_pyro.planning.simulator import OracleSimulator
 
 LEFT, RIGHT, OPEN = 0, 1, 2
 
@@ -148,8 +148,8 @@ def test_tiger_plans_with_the_same_pomcp():
 
 
 def test_tiger_filter_and_agent_with_the_generic_parts():
-    from delip_pyro.agents import POMCPAgent
-    from delip_pyro.filtering import FilterConfig, ParticleFilter
+    from delip_pyro.planning.agents import POMCPAgent
+    from delip_pyro.planning.filtering import FilterConfig, ParticleFilter
 
     pf = ParticleFilter(Tiger(), FilterConfig(n_particles=400))
     rng = np.random.default_rng(0)

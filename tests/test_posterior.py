@@ -7,8 +7,9 @@ import torch
 from pyro.infer import Trace_ELBO
 
 from delip_pyro.data import collect_random, roll_out
-from delip_pyro.guide import GuideConfig
-from delip_pyro.model import ModelConfig
+from delip_pyro.inference.guide import GuideConfig
+from delip_pyro.inference.loading import build
+from delip_pyro.inference.model import ModelConfig
 from delip_pyro.posterior import (
     load_inference_data,
     log_marginal_likelihood,
@@ -18,7 +19,6 @@ from delip_pyro.posterior import (
     posterior_inference_data,
     save_inference_data,
 )
-from delip_pyro.training import build
 
 
 @pytest.fixture(scope="module")
@@ -112,10 +112,11 @@ def test_the_posterior_concentrates_on_the_true_position_on_an_easy_trajectory()
     """A known-good model (true dynamics, nets regressed on positions) and a guide trained against it
     by the sleep phase; robots that start in front of the goal door see it at once, so the posterior
     must sit on the true (aligned) path with a spread far below the prior's 2.5."""
-    from delip_pyro.diagnostics import fit_reference_model
+    from delip_pyro.data import data_tensors
     from delip_pyro.envs import DoorsConfig
+    from delip_pyro.inference.objectives import fit_guide
     from delip_pyro.posterior import aligned_positions
-    from delip_pyro.training import data_tensors, fit_guide
+    from delip_pyro.testing import fit_reference_model
 
     torch.manual_seed(0)
     env = DoorsConfig(init_mean=6.0, init_std=2.5)

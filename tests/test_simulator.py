@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from delip_pyro.envs import DoorsConfig, DoorsPOMDP
-from delip_pyro.learned_simulator import (DoorsReferenceModel, FittedModel, LearnedSimulator,
-                                          LearnedSimulatorConfig)
-from delip_pyro.simulator import OracleSimulator, Simulator, signal_reward_keys
+from delip_pyro.planning.learned_simulator import FittedModel, LearnedSimulator, LearnedSimulatorConfig
+from delip_pyro.planning.simulator import OracleSimulator, Simulator, signal_reward_keys
+from delip_pyro.testing import DoorsReferenceModel
 
 
 @nb.njit
@@ -145,7 +145,7 @@ def test_tabulation_refused_for_a_huge_latent():
 
 
 def test_planning_modules_do_not_import_pyro():
-    code = ("import sys, delip_pyro.simulator, delip_pyro.learned_simulator, delip_pyro.filtering, "
-            "delip_pyro.planning, delip_pyro.agents, delip_pyro.evaluation; "
+    code = ("import sys, delip_pyro.planning.simulator, delip_pyro.planning.learned_simulator, delip_pyro.planning.filtering, "
+            "delip_pyro.planning, delip_pyro.planning.agents, delip_pyro.evaluation; "
             "sys.exit(1 if any(m == 'pyro' or m.startswith('pyro.') for m in sys.modules) else 0)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0

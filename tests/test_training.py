@@ -7,18 +7,13 @@ import torch
 
 from delip_pyro.checkpoint import load_checkpoint
 from delip_pyro.data import collect_random
-from delip_pyro.guide import GuideConfig
-from delip_pyro.initialization import InitConfig
-from delip_pyro.model import DelipModel, ModelConfig
-from delip_pyro.training import (
-    NonFiniteLossError,
-    TrainConfig,
-    Trainer,
-    TrainingError,
-    evaluate_elbo,
-    load_model,
-    load_model_and_guide,
-)
+from delip_pyro.errors import TrainingError
+from delip_pyro.inference.guide import GuideConfig
+from delip_pyro.inference.init.start import InitConfig
+from delip_pyro.inference.loading import load_model, load_model_and_guide
+from delip_pyro.inference.model import DelipModel, ModelConfig
+from delip_pyro.inference.objectives import evaluate_elbo
+from delip_pyro.inference.training import NonFiniteLossError, TrainConfig, Trainer
 
 SMALL = dict(batch_size=10, checkpoint_every=1, eval_episodes=10, clamp_epochs=1, patience=0)
 RANDOM = InitConfig(method="random")  # these tests are about SVI; the grid-em start has its own (test_initialization)

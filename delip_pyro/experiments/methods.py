@@ -146,8 +146,8 @@ def _evaluate(agent, cell: Cell, config: ExperimentConfig) -> dict:
 
 
 def _planning_configs(config: ExperimentConfig):
-    from ..filtering import FilterConfig
-    from ..planning import POMCPConfig
+    from ..planning.filtering import FilterConfig
+    from ..planning.pomcp import POMCPConfig
 
     return POMCPConfig(simulations=config.simulations, max_depth=config.rollout_depth), FilterConfig(n_particles=config.particles)
 
@@ -165,7 +165,7 @@ def _reward_free(seed: int, config: ExperimentConfig):
 
 
 def pretrain_delip(config: ExperimentConfig, path: Path, seed: int) -> None:
-    from ..training import Trainer
+    from ..inference.training import Trainer
 
     path.mkdir(parents=True, exist_ok=True)
     tc = _delip_train_config(config, "pretrain")
@@ -174,7 +174,7 @@ def pretrain_delip(config: ExperimentConfig, path: Path, seed: int) -> None:
 
 def _delip_train_config(config: ExperimentConfig, mode: str):
     """The ``TrainConfig`` of a DELIP training run of the experiment (pretraining has its own limits)."""
-    from ..training import TrainConfig
+    from ..inference.training import TrainConfig
 
     pre = mode == "pretrain"
     return TrainConfig(mode=mode, max_epochs=config.delip_max_epochs,
@@ -184,14 +184,14 @@ def _delip_train_config(config: ExperimentConfig, mode: str):
 
 def _delip_init(config: ExperimentConfig):
     """The start of a DELIP training run (Rewards-Only always starts from its pretraining)."""
-    from ..initialization import InitConfig
+    from ..inference.init.start import InitConfig
 
     return InitConfig(method=config.delip_init)
 
 
 def pretrain_drqn(config: ExperimentConfig, path: Path, seed: int) -> None:
-    from ..baselines.drqn import DRQNConfig
-    from ..baselines.drqn_train import train_stage
+    from ..baselines.drqn.network import DRQNConfig
+    from ..baselines.drqn.train import train_stage
 
     path.mkdir(parents=True, exist_ok=True)
     dc = DRQNConfig(max_epochs=config.drqn_max_epochs, pretrain_max_epochs=config.drqn_pretrain_max_epochs,
@@ -201,8 +201,9 @@ def pretrain_drqn(config: ExperimentConfig, path: Path, seed: int) -> None:
 
 # --- the methods ------------------------------------------------------------------------------
 def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:
-    from ..agents import DELIPAgent
-    from ..training import Trainer, load_model
+    from ..inference.loading import load_model
+    from ..inference.training import Trainer
+    from ..planning.agents import DELIPAgent
 
     workdir.mkdir(parents=True, exist_ok=True)
     data = training_data(cell, config)
@@ -222,9 +223,9 @@ def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -
 
 
 def run_drqn(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:
-    from ..baselines.drqn import DRQNConfig
-    from ..baselines.drqn_agent import DRQNAgent
-    from ..baselines.drqn_train import pretrained_body, train_stage
+    from ..baselines.drqn.network import DRQNConfig
+    from ..baselines.drqn.agent import DRQNAgent
+    from ..baselines.drqn.train import pretrained_body, train_stage
 
     workdir.mkdir(parents=True, exist_ok=True)
     data = training_data(cell, config)
@@ -242,14 +243,14 @@ def run_drqn(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) ->
 
 
 def run_oracle(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:
-    from ..agents import OracleAgent
+    from ..planning.agents import OracleAgent
 
     pomcp, filt = _planning_configs(config)
     return {**_evaluate(OracleAgent(config.env_config(cell.variant), pomcp, filt), cell, config), "train_seconds": 0.0}
 
 
 def run_random(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:
-    from ..agents import RandomAgent
+    from ..planning.agents import RandomAgent
 
     return {**_evaluate(RandomAgent(), cell, config), "train_seconds": 0.0}
 

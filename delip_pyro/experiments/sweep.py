@@ -3,7 +3,7 @@
 A *cell* is one (variant, method, training episodes, seed). Methods are looked up by name in a
 registry of ``"module:function"`` strings, so that worker processes (local or Ray) can import
 them. What several cells share (a seed's reward-free pretraining) is a *dependency*: built once
-into ``<out>/shared/<key>`` and reused by every cell, and by a resumed sweep.
+into the folder ``<key>`` of the sweep's ``shared`` folder, and reused by every cell and by a resumed sweep.
 """
 
 from __future__ import annotations

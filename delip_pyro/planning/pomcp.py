@@ -1,4 +1,4 @@
-"""POMCP (Silver & Veness 2010; Algorithm 1 of the DELIP paper) for any :class:`~delip_pyro.simulator.Simulator`.
+"""POMCP (Silver & Veness 2010; Algorithm 1 of the DELIP paper) for any :class:`~delip_pyro.planning.simulator.Simulator`.
 
 The tree holds histories: action statistics per node, children keyed by the simulator's
 ``observation_key`` of (observation, reward). Root states are drawn from a particle belief; after
@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from ..simulator import compiled_of
+from .simulator import compiled_of
 from . import _kernels as K
 
 

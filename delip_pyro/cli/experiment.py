@@ -5,14 +5,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import sys
 from pathlib import Path
 
 from ..config import add_dataclass_arguments
-from .methods import PRESETS, REGISTRY, ExperimentConfig, preset
-from .sweep import plan_cells, run_sweep
+from ..experiments.methods import PRESETS, REGISTRY, ExperimentConfig, preset
+from ..experiments.sweep import plan_cells, run_sweep
+from . import check_writable_folder
+from . import main as cli_main
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``delip experiment``: preset, output folder, seed, backend, and overrides of every sweep setting."""
     p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="starting settings (default: quick)")
     p.add_argument("--out", required=True, help="the sweep's folder (results.jsonl, summary.csv, figures)")
     p.add_argument("--seed", type=int, default=None, help="run this one seed (overrides --exp-seeds)")
@@ -29,6 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
+    """The preset with the options given on the command line (and ``--seed``) applied."""
     overrides = {}
     for f in dataclasses.fields(ExperimentConfig):
         v = getattr(args, "exp_" + f.name)
@@ -40,6 +45,8 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run the sweep's unfinished cells, then print where its results, summary and figure are."""
+    check_writable_folder(args.out)
     config = config_from_args(args)
     cells = plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
     workers = min(config.workers, os.cpu_count() or 1)
@@ -58,16 +65,6 @@ def run(args: argparse.Namespace) -> int:
     return 1 if outcome.failed else 0
 
 
-def register(subparsers) -> None:
-    p = subparsers.add_parser("experiment", help="the paper's sweep: return and regret vs training episodes")
-    add_arguments(p)
-    p.set_defaults(func=run)
-
-
 def main(argv: list[str] | None = None) -> int:
     """``delip experiment ARGV`` with the command line's error handling (one line, exit 2)."""
-    import sys
-
-    from ..cli import main as cli_main
-
     return cli_main(["experiment", *(sys.argv[1:] if argv is None else argv)])

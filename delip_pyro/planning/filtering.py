@@ -1,4 +1,4 @@
-"""Bayesian filtering with importance-weighted particles, for any :class:`~delip_pyro.simulator.Simulator`.
+"""Bayesian filtering with importance-weighted particles, for any :class:`~delip_pyro.planning.simulator.Simulator`.
 
 Each real step propagates the particles through the simulator's transition (the proposal) and
 weights them by the likelihood of the real observation AND reward; systematic resampling when the

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..envs import N_ACTIONS, OBS_DIM, SIGNAL_NAMES
+from ...envs import N_ACTIONS, OBS_DIM, SIGNAL_NAMES
 
 CHECKPOINT_KIND = "drqn"
 AUX_HEADS = SIGNAL_NAMES  # pretraining head k maximises the observed signal k: left, right, door
@@ -126,6 +126,7 @@ class DRQNNetwork(nn.Module):
 
 
 def network_from_config(config: DRQNConfig, n_heads: int = 1) -> DRQNNetwork:
+    """A fresh network of ``config``'s sizes with ``n_heads`` Q heads."""
     return DRQNNetwork(config.input_dim, config.hidden, config.lstm_hidden, n_heads)
 
 
@@ -193,12 +194,3 @@ def td_loss(q_online: torch.Tensor, q_target: torch.Tensor, actions: torch.Tenso
     per = F.huber_loss(q_taken, y, reduction="none", delta=1.0) if huber else 0.5 * err**2
     return per.mean(dim=(0, 1)).sum()
 
-
-def __getattr__(name: str):
-    # ``from delip_pyro.baselines.drqn import DRQNAgent`` (as ``delip plan --drqn`` does) without an
-    # import cycle: the agent module builds on this one.
-    if name == "DRQNAgent":
-        from .drqn_agent import DRQNAgent
-
-        return DRQNAgent
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

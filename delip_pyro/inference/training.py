@@ -8,7 +8,6 @@ leaves the last good checkpoint as it was.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import math
@@ -20,24 +19,18 @@ from typing import Literal
 import numpy as np
 import pyro
 import torch
-from pyro.infer import SVI, JitTrace_ELBO, Trace_ELBO
 from pyro.optim import Adam, ClippedAdam
 
-from .checkpoint import CheckpointError, capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
-from .config import add_dataclass_arguments, dataclass_from_arguments
-from .data import BalancedBatchSampler, TrajectoryDataset
-from .grid_em import GridEMConfig
-from .guide import DelipGuide, GuideConfig
-from .initialization import InitConfig, InitializationError, initialize_from_grid_em
-from .io import run_metadata
-from .model import DelipModel, ModelConfig
-from .model import load_model as _load_model
-
-CHECKPOINT_KIND = "delip-model"
-
-
-class TrainingError(ValueError):
-    """Training cannot start or continue; the message says why."""
+from ..checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
+from ..data import BalancedBatchSampler, TrajectoryDataset, data_tensors
+from ..errors import TrainingError
+from ..io import run_metadata
+from .guide import GuideConfig
+from .init.grid_em import GridEMConfig
+from .init.start import InitConfig, InitializationError, initialize_from_grid_em
+from .loading import CHECKPOINT_KIND, build
+from .model import ModelConfig
+from .objectives import elbo_svi, evaluate_elbo, ramp, sleep_term, wake_sleep_svi
 
 
 class NonFiniteLossError(TrainingError):
@@ -127,70 +120,11 @@ class TrainConfig:
         return asdict(self)
 
 
-def data_tensors(data: TrajectoryDataset, device="cpu", with_rewards: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """``(observations [N, T, 3], actions [N, T] long, rewards [N, T] or None)`` as tensors."""
-    obs = torch.as_tensor(data.observations, dtype=torch.float32, device=device)
-    act = torch.as_tensor(data.actions, dtype=torch.long, device=device)
-    rew = None
-    if with_rewards and data.rewards is not None:
-        rew = torch.as_tensor(data.rewards, dtype=torch.float32, device=device)
-    return obs, act, rew
-
-
-def build(model_config: ModelConfig, guide_config: GuideConfig) -> tuple[DelipModel, DelipGuide]:
-    """A fresh model and its guide (the guide shares the model's clamp rule)."""
-    model = DelipModel(model_config)
-    guide = DelipGuide(model_config.latent_dim, guide_config, model_config)
-    return model, guide
-
-
 def _check_finite_data(obs, act, rew) -> None:
     for name, x in (("observations", obs), ("rewards", rew)):
         if x is not None and not torch.isfinite(x).all():
             idx = torch.nonzero(~torch.isfinite(x))[0].tolist()
             raise NonFiniteLossError(f"the training data's {name} contain NaN or infinite values (first at {idx})")
-
-
-@torch.no_grad()
-def evaluate_elbo(
-    model: DelipModel,
-    guide: DelipGuide,
-    data: TrajectoryDataset,
-    seed: int = 0,
-    batch_size: int = 100,
-    use_rewards: bool | None = None,
-    num_particles: int = 1,
-) -> float:
-    """Held-out ELBO in nats per trajectory step (higher is better); deterministic for a seed.
-
-    ``use_rewards`` (default: when the data hold rewards) switches the reward site; pass False for
-    a reward-free (pretrain) model, whose reward net was never trained.
-    """
-    if use_rewards is None:
-        use_rewards = data.has_rewards
-    device = next(model.parameters()).device
-    obs, act, rew = data_tensors(data, device, with_rewards=True)
-    if use_rewards and rew is None:
-        raise TrainingError("evaluate_elbo: use_rewards=True but the data hold no rewards")
-    state = torch.get_rng_state()
-    torch.manual_seed(seed)
-    elbo = Trace_ELBO(num_particles=num_particles)
-    total = 0.0
-    n, T = act.shape
-    try:
-        for start in range(0, n, batch_size):
-            sl = slice(start, start + batch_size)
-            r = rew[sl] if rew is not None else None
-            total += elbo.loss(
-                lambda o, a, r: model.model(o, a, r if use_rewards else None, register=False),
-                lambda o, a, r: guide.guide(o, a, r, register=False),
-                obs[sl],
-                act[sl],
-                r,
-            )
-    finally:
-        torch.set_rng_state(state)
-    return -total / (n * T)
 
 
 class Trainer:
@@ -219,6 +153,27 @@ class Trainer:
         self.log_path = Path(log_path) if log_path else self.out.with_name(self.out.name + ".log.jsonl")
         torch.set_num_threads(config.num_threads)
         pyro.enable_validation(config.pyro_validation)
+        self._check_request(data, pretrained, resume, force)
+        resumed = load_checkpoint(self.out, CHECKPOINT_KIND) if resume else None
+        pre = load_checkpoint(pretrained, CHECKPOINT_KIND) if resumed is None and config.mode == "rewards-only" else None
+        self._set_configs(resumed, pre, pretrained, model_config, guide_config, init_config, grid_config)
+        self._build_networks(pre)
+        self._prepare_data(data)
+        if config.mode == "rewards-only":
+            self._hold_all_but_the_reward_net()
+        self.optim = self._make_optim()
+        self._reset_progress()
+        if resumed is None and self.init_config.method == "grid-em":
+            self._initialize()
+        pyro.clear_param_store()
+        if resumed is not None:
+            self._restore(resumed)
+        self.svi = self._make_svi()
+
+    # ---- setting up -------------------------------------------------------------------------
+    def _check_request(self, data: TrajectoryDataset, pretrained, resume: bool, force: bool) -> None:
+        """Refuse an output, a mode or a device that this run cannot use, before any work."""
+        config = self.config
         if self.out.exists() and not (resume or force):
             raise FileExistsError(f"{self.out}: already exists; pass --resume to continue it or --force to replace it")
         if resume and not self.out.exists():
@@ -234,47 +189,58 @@ class Trainer:
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise TrainingError("--device cuda was asked for, but no CUDA device is available")
 
-        resumed = load_checkpoint(self.out, CHECKPOINT_KIND) if resume else None
+    def _set_configs(self, resumed: dict | None, pre: dict | None, pretrained, model_config, guide_config, init_config, grid_config) -> None:
+        """The model's, guide's and start's settings: a resumed run's own, the pretrained model's
+        (Rewards-Only), or the given ones; and how long the model is held."""
         if resumed is not None:
-            if resumed["seed"] != seed:
-                raise TrainingError(f"{self.out}: was trained with seed {resumed['seed']}, not {seed}")
+            if resumed["seed"] != self.seed:
+                raise TrainingError(f"{self.out}: was trained with seed {resumed['seed']}, not {self.seed}")
             model_config = ModelConfig.from_saved(resumed["model_config"])
             guide_config = GuideConfig(**resumed["guide_config"])
             self.pretrained_path = resumed.get("pretrained")
-            try:
-                init_config = InitConfig(**resumed.get("init_config", {"method": "random"}))
-                grid_config = GridEMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in resumed.get("grid_config", {}).items()})
-            except TypeError as e:
-                raise TrainingError(f"{self.out}: its start's settings do not fit this version ({e}); retrain it") from None
-        elif config.mode == "rewards-only":
-            pre = load_checkpoint(pretrained, CHECKPOINT_KIND)
+            init_config, grid_config = self._saved_start(resumed)
+        elif pre is not None:
             model_config = ModelConfig.from_saved(pre["model_config"])
             guide_config = GuideConfig(**pre["guide_config"])
             self.pretrained_path = str(pretrained)
         else:
             model_config = model_config or ModelConfig()
             guide_config = guide_config or GuideConfig()
-            if config.mode == "pretrain" and guide_config.reward_input:
+            if self.config.mode == "pretrain" and guide_config.reward_input:
                 guide_config = GuideConfig(**dict(guide_config.to_dict(), reward_input=False))
             self.pretrained_path = None
         self.model_config, self.guide_config = model_config, guide_config
         self.init_config, self.grid_config = init_config or InitConfig(), grid_config or GridEMConfig()
-        if config.mode == "rewards-only":  # the pretrained model is the start
+        if self.config.mode == "rewards-only":  # the pretrained model is the start
             self.init_config = InitConfig(method="random")
-        self.freeze_model_epochs = config.freeze_model_epochs
+        self.freeze_model_epochs = self.config.freeze_model_epochs
         if self.freeze_model_epochs is None:
             self.freeze_model_epochs = math.inf if self.init_config.method == "grid-em" else 0
 
-        torch.manual_seed(seed)
-        np.random.seed(seed)
-        self.model, self.guide = build(model_config, guide_config)
-        if resumed is None and config.mode == "rewards-only":
+    def _saved_start(self, resumed: dict) -> tuple[InitConfig, GridEMConfig]:
+        """The start's settings stored in a checkpoint (older checkpoints: the random start)."""
+        try:
+            init_config = InitConfig(**resumed.get("init_config", {"method": "random"}))
+            grid_config = GridEMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in resumed.get("grid_config", {}).items()})
+        except TypeError as e:
+            raise TrainingError(f"{self.out}: its start's settings do not fit this version ({e}); retrain it") from None
+        return init_config, grid_config
+
+    def _build_networks(self, pre: dict | None) -> None:
+        """The seeded model and guide on the run's device, from the pretrained states if any."""
+        torch.manual_seed(self.seed)
+        np.random.seed(self.seed)
+        self.model, self.guide = build(self.model_config, self.guide_config)
+        if pre is not None:
             self.model.load_state_dict(pre["model_state"])
             self.guide.load_state_dict(pre["guide_state"])
         self.model.to(self.device)
         self.guide.to(self.device)
 
-        self.train_data, self.heldout_data = data.split(config.holdout_fraction, seed=seed)
+    def _prepare_data(self, data: TrajectoryDataset) -> None:
+        """The train / held-out split, the training tensors, the episodes scored each epoch, the sampler."""
+        config = self.config
+        self.train_data, self.heldout_data = data.split(config.holdout_fraction, seed=self.seed)
         self.use_rewards = config.mode != "pretrain"
         self.obs, self.act, self.rew = data_tensors(self.train_data, self.device, with_rewards=self.use_rewards)
         n_eval = min(config.eval_episodes, self.heldout_data.n_episodes)
@@ -282,16 +248,20 @@ class Trainer:
         # pretraining ignores rewards, so its batches are uniform (as the paper's footnote says)
         balanced = self.use_rewards and self.train_data.has_rewards
         returns = self.train_data.returns() if balanced else np.zeros(self.train_data.n_episodes)
-        self.sampler = BalancedBatchSampler(returns, config.batch_size, config.n_bins, seed=seed)
-        if config.mode == "rewards-only":
-            self.model.train_reward_only = True
-            for p in self.model.parameters():
-                p.requires_grad_(False)
-            for p in self.model.reward.parameters():
-                p.requires_grad_(True)
-            for p in self.guide.parameters():
-                p.requires_grad_(False)
-        self.optim = self._make_optim()
+        self.sampler = BalancedBatchSampler(returns, config.batch_size, config.n_bins, seed=self.seed)
+
+    def _hold_all_but_the_reward_net(self) -> None:
+        """Rewards-Only: only the reward net learns (and only it is registered with Pyro)."""
+        self.model.train_reward_only = True
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        for p in self.model.reward.parameters():
+            p.requires_grad_(True)
+        for p in self.guide.parameters():
+            p.requires_grad_(False)
+
+    def _reset_progress(self) -> None:
+        """The counters and records of a run that has not trained yet."""
         self.epoch = 0
         self.step = 0
         self.history: list[dict] = []
@@ -300,19 +270,14 @@ class Trainer:
         self.elapsed_s = 0.0
         self.stop_reason = None
         self.init_report = None
-        if resumed is None and self.init_config.method == "grid-em":
-            self._initialize()
-        pyro.clear_param_store()
-        if resumed is not None:
-            self._restore(resumed)
-        self.svi = self._make_svi()
 
+    # ---- pieces -----------------------------------------------------------------------------
     def _svi_seconds(self) -> float:
         """Seconds spent in SVI (the elapsed time less the start's)."""
         return self.elapsed_s - ((self.init_report or {}).get("seconds_total") or 0.0)
 
     def _initialize(self) -> None:
-        """The grid-EM start (:mod:`delip_pyro.initialization`); its time counts against the budget."""
+        """The grid-EM start (:mod:`delip_pyro.inference.init.start`); its time counts against the budget."""
         t0 = time.perf_counter()
         self._set_clamp(0)  # the guide's sleep phase simulates from the model as epoch 0 will see it
         try:
@@ -323,31 +288,35 @@ class Trainer:
             raise TrainingError(str(e)) from None
         self.elapsed_s = self.init_report["seconds_total"] = time.perf_counter() - t0
 
-    # ---- pieces -----------------------------------------------------------------------------
     def _make_optim(self):
+        """Pyro's ClippedAdam (plain Adam with ``clip_norm`` 0) with the configured settings."""
         c = self.config
         args = {"lr": c.lr, "betas": (c.beta1, c.beta2), "weight_decay": c.weight_decay}
         if c.clip_norm > 0:
             return ClippedAdam(dict(args, clip_norm=c.clip_norm, lrd=c.lr_decay))
         return Adam(args)
 
-    def _make_svi(self) -> SVI:
+    def _make_svi(self):
+        """SVI on the ELBO, or (``guide_objective`` sleep or both) the wake-sleep objective."""
         c = self.config
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
-            self._elbo = Trace_ELBO()
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
-            return SVI(self._model_fn, guide_fn, self.optim, loss=self._elbo.differentiable_loss, loss_and_grads=self._wake_sleep_loss_and_grads)
-        return SVI(self._model_fn, self._guide_fn, self.optim, JitTrace_ELBO() if c.elbo == "jit" else Trace_ELBO())
+            weight = c.sleep_weight if c.guide_objective == "both" else 1.0
+            # sleep_loss is looked up at each step, so a replaced one takes effect
+            return wake_sleep_svi(self._model_fn, guide_fn, self.optim, lambda act, n: self.sleep_loss(act, n), weight)
+        return elbo_svi(self._model_fn, self._guide_fn, self.optim, jit=c.elbo == "jit")
 
     # (tensors positional, constants as keywords: what JitTrace_ELBO can trace)
     def _model_fn(self, obs, act, index, annealing, temper, rew=None, *, n_total):
+        """The model's Pyro program on a batch, annealed and tempered."""
         return self.model.model(obs, act, rew, index=index, n_total=n_total, annealing=annealing, likelihood_scale=temper)
 
     def _guide_fn(self, obs, act, index, annealing, temper, rew=None, *, n_total):
+        """The guide's Pyro program on a batch (registered unless only the reward net learns)."""
         return self.guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing, register=self.config.mode != "rewards-only")
 
     def _guide_fn_no_grad(self, *args, **kwargs):
-        # the sleep objective trains the guide; the ELBO then only needs the states it draws
+        """The guide without gradients: the sleep objective trains it, the ELBO only needs its states."""
         with torch.no_grad():
             return self._guide_fn(*args, **kwargs)
 
@@ -356,30 +325,25 @@ class Trainer:
         plate (``n_total / B``)."""
         return (n_total / act.shape[0]) * sleep_term(self.model, self.guide, act, self.use_rewards).sum()
 
-    def _wake_sleep_loss_and_grads(self, model, guide, obs, act, index, annealing, temper, rew=None, *, n_total):
-        """Backpropagate the ELBO (the model's objective) and the guide's sleep term; return the
-        ELBO's loss, which is what the log reports."""
-        elbo_loss = self._elbo.differentiable_loss(model, guide, obs, act, index, annealing, temper, rew, n_total=n_total)
-        sleep = self.sleep_loss(act, n_total)
-        weight = self.config.sleep_weight if self.config.guide_objective == "both" else 1.0
-        (elbo_loss + weight * sleep).backward()
-        return elbo_loss.detach()
-
     def _step_context(self):
+        """The context of one SVI step: a JIT loss runs without torch's graph optimiser."""
         if self.config.elbo != "jit":
             return contextlib.nullcontext()
         # torch's default JIT executor spends minutes optimising the unrolled graph; this one does not
         return torch.jit.optimized_execution(False)
 
     def _annealing(self, epoch: int) -> float:
-        return _ramp(epoch, self.config.min_annealing, self.config.annealing_epochs)
+        """The KL-annealing factor of ``epoch`` (the latent sites' scale)."""
+        return ramp(epoch, self.config.min_annealing, self.config.annealing_epochs)
 
     def _temper(self, epoch: int) -> float:
+        """The deterministic-annealing factor of ``epoch`` (the likelihood sites' scale)."""
         if self.config.mode == "rewards-only":
             return 1.0
-        return _ramp(epoch, self.config.temper_start, self.config.temper_epochs)
+        return ramp(epoch, self.config.temper_start, self.config.temper_epochs)
 
     def _set_clamp(self, epoch: int) -> None:
+        """The early variance clamp on for the first ``clamp_epochs`` (Rewards-Only: the reward net's only)."""
         on = epoch < self.config.clamp_epochs
         if self.config.mode == "rewards-only":
             self.model.set_variance_clamp(on, parts=("reward",))
@@ -402,9 +366,11 @@ class Trainer:
                 p.requires_grad_(model_on)
 
     def _params_finite(self) -> bool:
+        """Whether every model and guide parameter is finite."""
         return all(torch.isfinite(p).all() for p in list(self.model.parameters()) + list(self.guide.parameters()))
 
     def state(self) -> dict:
+        """The checkpoint's content: networks, optimizer, settings, progress, RNG states, the data's provenance."""
         return {
             "seed": self.seed,
             "mode": self.config.mode,
@@ -434,11 +400,13 @@ class Trainer:
         }
 
     def save(self) -> None:
+        """Write the checkpoint atomically, unless a parameter is not finite (the last good one is kept)."""
         if not self._params_finite():
             raise NonFiniteLossError(f"parameters are not finite at epoch {self.epoch}; {self.out} was not overwritten")
         save_checkpoint(self.out, CHECKPOINT_KIND, self.state())
 
     def _restore(self, ck: dict) -> None:
+        """Continue exactly where the checkpoint ``ck`` stopped (networks, optimizer, progress, RNG states)."""
         self.model.load_state_dict(ck["model_state"])
         self.guide.load_state_dict(ck["guide_state"])
         self.optim.set_state(ck["optim_state"])
@@ -451,96 +419,33 @@ class Trainer:
         restore_rng_state(ck["rng"])
 
     def _log(self, row: dict, fresh: bool) -> None:
+        """Append ``row`` as a JSON line to the log file (``fresh``: start the file anew)."""
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "w" if fresh else "a") as f:
             f.write(json.dumps(row) + "\n")
 
     # ---- the loop ---------------------------------------------------------------------------
     def run(self, max_epochs: int | None = None) -> dict:
-        """Train until ``max_epochs`` (default: the config's), the time budget or convergence."""
-        c = self.config
-        max_epochs = c.max_epochs if max_epochs is None else max_epochs
+        """Train until ``max_epochs`` (default: the config's), the step limit, the time budget or
+        convergence; returns the run's summary."""
+        max_epochs = self.config.max_epochs if max_epochs is None else max_epochs
         _check_finite_data(self.obs, self.act, self.rew)
-        n_total, T = self.act.shape
         fresh_log = self.epoch == 0
         t_start = time.perf_counter() - self.elapsed_s
-        bar = None
-        if self.progress:
-            from tqdm.auto import tqdm
-
-            total = max_epochs
-            if c.max_steps:  # the step limit may end the run first: size the bar (and its ETA) by it
-                total = min(total, self.epoch + max(0, math.ceil((c.max_steps - self.step) / max(1, len(self.sampler)))))
-            bar = tqdm(total=total, initial=self.epoch, unit="epoch", dynamic_ncols=True)
+        bar = self._progress_bar(max_epochs)
         self.stop_reason = None
         # this run's modules own the parameter names (the optimizer keeps its state per tensor)
         pyro.clear_param_store()
-        if c.elbo == "jit":  # a compiled loss holds the names of the param store it was traced with
+        if self.config.elbo == "jit":  # a compiled loss holds the names of the param store it was traced with
             self.svi = self._make_svi()
         try:
             while self.epoch < max_epochs:
-                self._set_clamp(self.epoch)
-                self._set_frozen(self.epoch)
-                ann = torch.tensor(self._annealing(self.epoch), device=self.device)
-                temper = torch.tensor(self._temper(self.epoch), device=self.device)
-                losses = []
-                for idx in self.sampler:
-                    index = torch.as_tensor(idx, device=self.device)
-                    args = (self.obs[index], self.act[index], index, ann, temper)
-                    if self.rew is not None:
-                        args += (self.rew[index],)
-                    with self._step_context():
-                        loss = self.svi.step(*args, n_total=n_total)
-                    self.step += 1
-                    if not math.isfinite(loss):
-                        raise NonFiniteLossError(
-                            f"the loss became {loss} at epoch {self.epoch + 1}, step {self.step}; "
-                            f"stopped, and the last good checkpoint {self.out} was kept"
-                        )
-                    losses.append(loss)
-                if not self._params_finite():
-                    raise NonFiniteLossError(
-                        f"parameters became NaN or infinite at epoch {self.epoch + 1}; stopped, "
-                        f"and the last good checkpoint {self.out} was kept"
-                    )
-                self.epoch += 1
-                train_elbo = -float(np.mean(losses)) / (n_total * T)
-                held = evaluate_elbo(self.model, self.guide, self.eval_data, seed=self.seed + self.epoch, use_rewards=self.use_rewards)
-                self.elapsed_s = time.perf_counter() - t_start
-                if not math.isfinite(held):
-                    raise NonFiniteLossError(f"the held-out ELBO became {held} at epoch {self.epoch}; the last good checkpoint {self.out} was kept")
-                if held > self.best_heldout + c.min_improvement:
-                    self.best_heldout, self.stale_epochs = held, 0
-                else:
-                    self.stale_epochs += 1
-                row = {
-                    "epoch": self.epoch,
-                    "step": self.step,
-                    "train_elbo_per_step": train_elbo,
-                    "heldout_elbo_per_step": held,
-                    "clamped": self.epoch - 1 < c.clamp_epochs,
-                    "annealing": float(ann),
-                    "likelihood_scale": float(temper),
-                    "elapsed_s": round(self.elapsed_s, 2),
-                    "seconds_per_step": round(self._svi_seconds() / max(1, self.step), 4),
-                }
-                self.history.append(row)
-                self._log(row, fresh_log)
+                row = self._train_epoch(t_start)
+                self._record(row, fresh_log)
                 fresh_log = False
-                if bar is not None:
-                    if c.time_budget_s and self.epoch > 0:  # the budget may end the run first: resize the bar (and its ETA)
-                        per_epoch = max(self._svi_seconds(), 1e-9) / self.epoch  # the start's minutes are not an epoch's
-                        left = math.ceil(max(0.0, c.time_budget_s - self.elapsed_s) / per_epoch)
-                        bar.total = min(total, self.epoch + left)
-                    bar.update(1)
-                    bar.set_postfix(train=f"{train_elbo:.3f}", heldout=f"{held:.3f}", s_step=f"{row['seconds_per_step']:.3f}")
-                if c.max_steps and self.step >= c.max_steps:
-                    self.stop_reason = f"max_steps ({c.max_steps}) reached"
-                elif c.patience and self.stale_epochs >= c.patience:
-                    self.stop_reason = f"converged: held-out ELBO did not improve for {c.patience} epochs"
-                elif c.time_budget_s and self.elapsed_s >= c.time_budget_s:
-                    self.stop_reason = f"time budget of {c.time_budget_s:.0f} s reached"
-                if self.stop_reason or self.epoch % c.checkpoint_every == 0:
+                self._update_bar(bar, row)
+                self.stop_reason = self._stop_reason()
+                if self.stop_reason or self.epoch % self.config.checkpoint_every == 0:
                     self.save()
                 if self.stop_reason:
                     break
@@ -550,6 +455,102 @@ class Trainer:
         finally:
             if bar is not None:
                 bar.close()
+        return self._summary()
+
+    def _train_epoch(self, t_start: float) -> dict:
+        """One pass over the sampler's batches, then the held-out ELBO: the epoch's log row."""
+        c = self.config
+        self._set_clamp(self.epoch)
+        self._set_frozen(self.epoch)
+        ann = torch.tensor(self._annealing(self.epoch), device=self.device)
+        temper = torch.tensor(self._temper(self.epoch), device=self.device)
+        losses = [self._svi_step(idx, ann, temper) for idx in self.sampler]
+        if not self._params_finite():
+            raise NonFiniteLossError(
+                f"parameters became NaN or infinite at epoch {self.epoch + 1}; stopped, "
+                f"and the last good checkpoint {self.out} was kept"
+            )
+        self.epoch += 1
+        n_total, T = self.act.shape
+        train_elbo = -float(np.mean(losses)) / (n_total * T)
+        held = evaluate_elbo(self.model, self.guide, self.eval_data, seed=self.seed + self.epoch, use_rewards=self.use_rewards)
+        self.elapsed_s = time.perf_counter() - t_start
+        if not math.isfinite(held):
+            raise NonFiniteLossError(f"the held-out ELBO became {held} at epoch {self.epoch}; the last good checkpoint {self.out} was kept")
+        if held > self.best_heldout + c.min_improvement:
+            self.best_heldout, self.stale_epochs = held, 0
+        else:
+            self.stale_epochs += 1
+        return {
+            "epoch": self.epoch,
+            "step": self.step,
+            "train_elbo_per_step": train_elbo,
+            "heldout_elbo_per_step": held,
+            "clamped": self.epoch - 1 < c.clamp_epochs,
+            "annealing": float(ann),
+            "likelihood_scale": float(temper),
+            "elapsed_s": round(self.elapsed_s, 2),
+            "seconds_per_step": round(self._svi_seconds() / max(1, self.step), 4),
+        }
+
+    def _svi_step(self, idx: np.ndarray, ann: torch.Tensor, temper: torch.Tensor) -> float:
+        """One SVI step on the episodes ``idx [B]``; its loss (a non-finite one stops the run)."""
+        index = torch.as_tensor(idx, device=self.device)
+        args = (self.obs[index], self.act[index], index, ann, temper)
+        if self.rew is not None:
+            args += (self.rew[index],)
+        with self._step_context():
+            loss = self.svi.step(*args, n_total=self.act.shape[0])
+        self.step += 1
+        if not math.isfinite(loss):
+            raise NonFiniteLossError(
+                f"the loss became {loss} at epoch {self.epoch + 1}, step {self.step}; "
+                f"stopped, and the last good checkpoint {self.out} was kept"
+            )
+        return loss
+
+    def _record(self, row: dict, fresh_log: bool) -> None:
+        """Keep the epoch's row in the history and the log file (a fresh run starts a new file)."""
+        self.history.append(row)
+        self._log(row, fresh_log)
+
+    def _stop_reason(self) -> str | None:
+        """Why training stops after this epoch (the step limit, convergence, the time budget), or None."""
+        c = self.config
+        if c.max_steps and self.step >= c.max_steps:
+            return f"max_steps ({c.max_steps}) reached"
+        if c.patience and self.stale_epochs >= c.patience:
+            return f"converged: held-out ELBO did not improve for {c.patience} epochs"
+        if c.time_budget_s and self.elapsed_s >= c.time_budget_s:
+            return f"time budget of {c.time_budget_s:.0f} s reached"
+        return None
+
+    def _progress_bar(self, max_epochs: int):
+        """A tqdm bar over epochs (None without ``progress``), sized by the step limit if it ends the run first."""
+        if not self.progress:
+            return None
+        from tqdm.auto import tqdm
+
+        c = self.config
+        self._bar_epochs = max_epochs
+        if c.max_steps:
+            self._bar_epochs = min(max_epochs, self.epoch + max(0, math.ceil((c.max_steps - self.step) / max(1, len(self.sampler)))))
+        return tqdm(total=self._bar_epochs, initial=self.epoch, unit="epoch", dynamic_ncols=True)
+
+    def _update_bar(self, bar, row: dict) -> None:
+        """Advance the bar by the epoch ``row``; with a time budget, resize it (and its ETA) by the epochs left."""
+        if bar is None:
+            return
+        if self.config.time_budget_s and self.epoch > 0:
+            per_epoch = max(self._svi_seconds(), 1e-9) / self.epoch  # the start's minutes are not an epoch's
+            left = math.ceil(max(0.0, self.config.time_budget_s - self.elapsed_s) / per_epoch)
+            bar.total = min(self._bar_epochs, self.epoch + left)
+        bar.update(1)
+        bar.set_postfix(train=f"{row['train_elbo_per_step']:.3f}", heldout=f"{row['heldout_elbo_per_step']:.3f}",
+                        s_step=f"{row['seconds_per_step']:.3f}")
+
+    def _summary(self) -> dict:
+        """What ``run`` returns: where and why it stopped, the last held-out ELBO, timings, the start's report."""
         return {
             "epochs": self.epoch,
             "steps": self.step,
@@ -560,109 +561,3 @@ class Trainer:
             "checkpoint": str(self.out),
             "init": self.init_report,
         }
-
-
-def _ramp(epoch: int, start: float, epochs: int) -> float:
-    """A schedule factor rising linearly from ``start`` at epoch 0 to 1 at ``epochs`` (1 throughout
-    if ``epochs`` is 0): KL annealing and deterministic annealing."""
-    if epochs == 0:
-        return 1.0
-    return min(1.0, start + (1.0 - start) * epoch / epochs)
-
-
-def sleep_term(model: DelipModel, guide: DelipGuide, actions: torch.Tensor, with_rewards: bool = True) -> torch.Tensor:
-    """``-log q(s | o, r, a)`` per trajectory ``[B]`` of episodes the model simulates for the action
-    sequences ``actions [B, T]``: the sleep phase's loss. Gradients reach the guide only."""
-    states, obs, rew = model.simulate(actions, with_rewards=with_rewards and guide.config.reward_input)
-    return -guide.log_prob(states, obs, actions, rew)
-
-
-def fit_guide(
-    model: DelipModel, guide: DelipGuide, actions: torch.Tensor, steps: int, batch_size: int = 100, lr: float = 3e-3, with_rewards: bool = True,
-    on_step=None,
-) -> list[float]:
-    """Train only the guide against a fixed model by the sleep objective: each step simulates
-    ``batch_size`` episodes for action sequences drawn from ``actions [N, T]`` and maximises
-    ``log q`` of their states. Returns the loss per step (nats per time step); ``on_step(loss)`` is
-    called after each."""
-    opt = torch.optim.Adam(guide.parameters(), lr=lr)
-    losses = []
-    for _ in range(steps):
-        act = actions[torch.randint(0, len(actions), (batch_size,))]
-        loss = sleep_term(model, guide, act, with_rewards).mean() / act.shape[1]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-        if on_step is not None:
-            on_step(losses[-1])
-    return losses
-
-
-# ---- loading ------------------------------------------------------------------------------------
-def load_model_and_guide(path: str | Path, device="cpu") -> tuple[DelipModel, DelipGuide, dict]:
-    """``(model, guide, checkpoint dict)`` from a training checkpoint, both in eval mode."""
-    ck = load_checkpoint(path, CHECKPOINT_KIND)
-    try:
-        model, guide = build(ModelConfig.from_saved(ck["model_config"]), GuideConfig(**ck["guide_config"]))
-        model.load_state_dict(ck["model_state"])
-        guide.load_state_dict(ck["guide_state"])
-    except (KeyError, TypeError, RuntimeError) as e:
-        raise CheckpointError(f"{path}: not a usable DELIP model checkpoint: {e}") from None
-    model.to(device).eval()
-    guide.to(device).eval()
-    return model, guide, ck
-
-
-def load_model(path: str | Path, device="cpu") -> DelipModel:
-    """The generative model of a training checkpoint, in eval mode (plain-torch methods ready).
-    The same as :func:`delip_pyro.model.load_model`, which needs no Pyro."""
-    return _load_model(path, device)
-
-
-# ---- command line -------------------------------------------------------------------------------
-def _cmd_train(args: argparse.Namespace) -> int:
-    from .cli import CommandError
-
-    data = TrajectoryDataset.load(args.data)
-    try:
-        trainer = Trainer(
-            data,
-            args.out,
-            args.seed,
-            dataclass_from_arguments(ModelConfig, args, prefix="model"),
-            dataclass_from_arguments(GuideConfig, args, prefix="guide"),
-            dataclass_from_arguments(TrainConfig, args),
-            pretrained=args.pretrained,
-            resume=args.resume,
-            force=args.force,
-            progress=not args.no_progress,
-            init_config=dataclass_from_arguments(InitConfig, args, prefix="init"),
-            grid_config=dataclass_from_arguments(GridEMConfig, args, prefix="grid"),
-        )
-        summary = trainer.run()
-    except (CheckpointError, TrainingError) as e:
-        raise CommandError(str(e)) from None
-    print(json.dumps(summary, indent=2))
-    return 0
-
-
-def add_train_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="training dataset (.npz from `delip collect`)")
-    p.add_argument("--seed", type=int, required=True, help="random seed")
-    p.add_argument("--out", required=True, help="checkpoint file to write (e.g. runs/x/model.pt)")
-    p.add_argument("--pretrained", default=None, help="mode rewards-only: the reward-free (pretrain) checkpoint")
-    p.add_argument("--resume", action="store_true", help="continue the run stored in --out")
-    p.add_argument("--force", action="store_true", help="replace an existing --out")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_dataclass_arguments(p, TrainConfig, title="training (SVI)")
-    add_dataclass_arguments(p, ModelConfig, prefix="model", title="generative model")
-    add_dataclass_arguments(p, GuideConfig, prefix="guide", title="guide")
-    add_dataclass_arguments(p, InitConfig, prefix="init", title="start (random, or from a grid-EM fit)")
-    add_dataclass_arguments(p, GridEMConfig, prefix="grid", title="grid EM (with --init-method grid-em)")
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("train", help="fit the DELIP model and guide with SVI (Full-Env, pretrain, Rewards-Only)")
-    add_train_arguments(p)
-    p.set_defaults(func=_cmd_train)

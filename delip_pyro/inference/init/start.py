@@ -2,11 +2,11 @@
 
 SVI from a random start lands in the "missing door" optimum on most seeds, and so does exact EM on a
 grid from a flat start: the optimum is the likelihood's, not the guide's (README, "Session 4"). EM
-on a grid whose maps are rebuilt once from the landmark signals (:mod:`delip_pyro.grid_em`) finds
+on a grid whose maps are rebuilt once from the landmark signals (:mod:`.grid_em`) finds
 the world. This module carries such a fit into the model: the latent's first coordinate is the
 grid's position, the linear transition moves it by the learned shifts, the observation and reward
 nets are regressed on the per-cell maps, and the guide learns by the sleep phase against that model
-(``training.fit_guide``) before SVI trains everything jointly.
+(:func:`~delip_pyro.inference.objectives.fit_guide`) before SVI trains everything jointly.
 """
 
 from __future__ import annotations
@@ -18,9 +18,11 @@ from typing import Callable, Literal
 import torch
 from torch.nn import functional as F
 
-from .diagnostics import on_centres
+from ...diagnostics.regions import on_centres
+from ...envs import N_ACTIONS, OBS_DIM
+from ..model import DelipModel
+from ..objectives import fit_guide
 from .grid_em import GridEMConfig, GridFit, fit_grid_em
-from .model import N_ACTIONS, OBS_DIM, DelipModel
 
 
 class InitializationError(ValueError):
@@ -30,7 +32,7 @@ class InitializationError(ValueError):
 @dataclass(frozen=True)
 class InitConfig:
     """How the model and guide start before SVI. ``grid-em``: from a grid-EM fit of the first
-    ``episodes`` training episodes (its settings: :class:`~delip_pyro.grid_em.GridEMConfig`)."""
+    ``episodes`` training episodes (its settings: :class:`~delip_pyro.inference.init.grid_em.GridEMConfig`)."""
 
     # grid-em: measured (README, session 5) to find all 4 doors and the goal reward where SVI from a
     # random start found them on 1 seed of 5
@@ -137,8 +139,6 @@ def initialize_from_grid_em(
     ``rewards [N, T]`` or None (the first ``config.episodes``). The model's variance clamp should be
     set as training will begin, since the guide's sleep phase simulates from it. Returns a report
     (moves, landmark distance, regression errors, the sleep loss, seconds per stage)."""
-    from .training import fit_guide
-
     n = min(config.episodes, len(actions))
     obs = observations[:n].double()
     act = actions[:n]

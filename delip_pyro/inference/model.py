@@ -4,7 +4,8 @@ One ``nn.Module`` holds the networks (registered with ``pyro.module``). Its plai
 ``transition_params``, ``observation_params``, ``reward_params``) are what a planner-side simulator
 calls, without Pyro; its Pyro ``model(...)`` uses the very same methods, so the two views agree,
 including the variance clamp (see :meth:`DelipModel.scale_from_log_var`). Pyro is imported only
-by ``model(...)``, so a planner can load and query a fitted model (:func:`load_model`) without it.
+by ``model(...)``, so a planner can load and query a fitted model
+(:func:`~delip_pyro.inference.loading.load_model`) without it.
 """
 
 from __future__ import annotations
@@ -17,8 +18,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-OBS_DIM = 3
-N_ACTIONS = 3
+from ..envs import N_ACTIONS, OBS_DIM
+
 CLAMP_PARTS = ("prior", "transition", "observation", "reward")
 
 
@@ -284,15 +285,3 @@ class DelipModel(nn.Module):
             else:
                 pyro.module("delip_model", self)
 
-
-def load_model(path, device="cpu") -> DelipModel:
-    """The generative model of a ``delip train`` checkpoint in eval mode, without importing Pyro."""
-    from .checkpoint import CheckpointError, load_checkpoint
-
-    ck = load_checkpoint(path, "delip-model")
-    try:
-        model = DelipModel(ModelConfig.from_saved(ck["model_config"]))
-        model.load_state_dict(ck["model_state"])
-    except (KeyError, TypeError, RuntimeError) as e:
-        raise CheckpointError(f"{path}: not a usable DELIP model checkpoint: {e}") from None
-    return model.to(device).eval()

@@ -11,9 +11,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from .envs import N_ACTIONS, DoorsConfig
+from ..envs import N_ACTIONS, DoorsConfig
 from .filtering import FilterConfig, ParticleFilter
-from .planning import POMCP, POMCPConfig, SearchResult
+from .pomcp import POMCP, POMCPConfig, SearchResult
 from .simulator import OracleSimulator
 
 
@@ -102,7 +102,7 @@ class OracleAgent(POMCPAgent):
 
 
 class DELIPAgent(POMCPAgent):
-    """DELIP: POMCP and the particle filter on a fitted model (see :mod:`delip_pyro.learned_simulator`)."""
+    """DELIP: POMCP and the particle filter on a fitted model (see :mod:`.learned_simulator`)."""
 
     def __init__(self, model, pomcp: POMCPConfig | None = None, filter: FilterConfig | None = None,
                  learned=None, seed: int = 0):

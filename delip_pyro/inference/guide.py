@@ -27,8 +27,9 @@ from pyro.distributions import TorchDistribution, constraints
 from torch import nn
 from torch.nn import functional as F
 
+from ..envs import N_ACTIONS, OBS_DIM
 from .mixture import MixtureOfDiagNormals
-from .model import N_ACTIONS, OBS_DIM, ModelConfig, clamped_scale
+from .model import ModelConfig, clamped_scale
 
 
 @dataclass(frozen=True)

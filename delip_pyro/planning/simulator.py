@@ -16,7 +16,7 @@ from typing import Any, Callable, NamedTuple, Protocol, runtime_checkable
 import numba as nb
 import numpy as np
 
-from .envs import DoorsConfig, DoorsPOMDP
+from ..envs import DoorsConfig, DoorsPOMDP
 
 DEFAULT_SIGNAL_THRESHOLD = 0.5
 DEFAULT_REWARD_THRESHOLDS = (-0.5, 0.5)

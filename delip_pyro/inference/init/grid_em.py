@@ -4,7 +4,7 @@ The latent is a position on a grid, each action shifts it by a learned amount, a
 and reward means are free per grid cell: exact inference, no network. From a flat start EM lands in
 a compressed world with doors missing (README, "Session 4"); rebuilding the maps by dead reckoning
 from the two landmark signals (the walls), once EM has found the moves, finds the task's world.
-:mod:`delip_pyro.initialization` uses the fit as the DELIP model's start; the probe
+:mod:`.start` uses the fit as the DELIP model's start; the probe
 ``scripts/probe_grid_em.py`` explores it.
 """
 

@@ -2,8 +2,7 @@
 
 ``DRQNAgent`` follows the project's agent protocol (``name``, ``reset``, ``act``, ``observe``).
 :func:`evaluate_batched` runs many episodes at once on the batched :class:`DoorsPOMDP` (one
-network call per time step for all of them), for benchmarks; it also runs the uniform random
-policy on exactly the same episodes.
+network call per time step for all of them): the evaluation loop's episodes and numbers, faster.
 """
 
 from __future__ import annotations
@@ -12,10 +11,12 @@ import os
 
 import numpy as np
 import torch
+from gymnasium.utils import seeding
 
-from ..checkpoint import CheckpointError, load_checkpoint
-from ..envs import N_ACTIONS, DoorsConfig, DoorsPOMDP
-from .drqn import CHECKPOINT_KIND, DRQNNetwork, build_inputs, step_input
+from ...checkpoint import CheckpointError, load_checkpoint
+from ...envs import N_ACTIONS, DoorsConfig, DoorsPOMDP
+from ...evaluation import episode_seeds
+from .network import CHECKPOINT_KIND, DRQNNetwork, build_inputs, step_input
 
 
 def load_network(path: str | os.PathLike) -> tuple[DRQNNetwork, dict]:
@@ -101,30 +102,33 @@ class DRQNAgent:
 
 def evaluate_batched(network: DRQNNetwork | None, episodes: int, seed: int, config: DoorsConfig | None = None,
                      prev_action_reward: bool = True) -> dict:
-    """Greedy DRQN (or, with ``network=None``, the uniform random policy) on ``episodes`` at once.
-
-    The environment draws from its own generator seeded with ``seed`` and consumes it the same
-    way whatever the actions, so every policy meets the same start positions and noise.
-    Returns per-episode ``returns`` and ``regrets`` (arrays ``[episodes]``) and their summaries.
+    """Greedy DRQN (or, with ``network=None``, the uniform random policy) on ``episodes`` at once: one
+    network call per time step for all of them. A fast path of :func:`~delip_pyro.evaluation.evaluate_agent`
+    for a :class:`DRQNAgent` (a :class:`~delip_pyro.planning.agents.RandomAgent`): each episode draws
+    from the generators that loop seeds it with, so the episodes, actions and returns are the same.
+    Returns per-episode ``returns`` and ``regrets`` (arrays ``[episodes]``), ``action_counts``
+    ``[episodes, n_actions]``, and their summaries.
     """
     config = config or DoorsConfig()
     pomdp = DoorsPOMDP(config)
-    env_rng = np.random.default_rng(seed)
-    policy_rng = np.random.default_rng([seed, 1])
-    x = pomdp.sample_initial(episodes, env_rng)
+    env_seeds, agent_rngs = zip(*(episode_seeds(seed, i) for i in range(episodes)))
+    noise = _EpisodeNoise(env_seeds, config.horizon)
+    x = pomdp.sample_initial(episodes, noise)
     x0 = x.copy()
-    o = pomdp.observe(x, env_rng)
+    o = pomdp.observe(x, noise)
     returns = np.zeros(episodes)
+    counts = np.zeros((episodes, N_ACTIONS), dtype=np.int64)
     prev_a, prev_r, state, discount = None, None, None, 1.0
     for _ in range(config.horizon):
         if network is None:
-            a = policy_rng.integers(0, N_ACTIONS, size=episodes)
+            a = np.array([rng.integers(N_ACTIONS) for rng in agent_rngs])
         else:
             inp = _batch_step_inputs(o, prev_a, prev_r, prev_action_reward)
             with torch.no_grad():
                 q, state = network(inp, state)
             a = q[:, 0, 0].argmax(-1).numpy()
-        x, o, r = pomdp.step(x, a, env_rng)
+        x, o, r = pomdp.step(x, a, noise)
+        counts[np.arange(episodes), a] += 1
         returns += discount * r
         discount *= config.gamma
         prev_a, prev_r = a, r
@@ -143,7 +147,26 @@ def evaluate_batched(network: DRQNNetwork | None, episodes: int, seed: int, conf
         "mean_full_information_return": float(pomdp.full_information_return(x0).mean()),
         "returns": returns,
         "regrets": regrets,
+        "action_counts": counts,
     }
+
+
+class _EpisodeNoise:
+    """The Gaussian draws of many episodes, each from its own generator seeded as the evaluation loop
+    seeds its environment: ``standard_normal(shape)``, ``shape[0]`` the episodes, gives each episode
+    its next ``prod(shape[1:])`` draws, in the order one environment would make them."""
+
+    def __init__(self, env_seeds, horizon: int):
+        # an episode draws its start and first observation [3], then a move and an observation [3] per step
+        self.z = np.stack([seeding.np_random(s)[0].standard_normal(4 * (horizon + 1)) for s in env_seeds])
+        self.used = 0
+
+    def standard_normal(self, shape) -> np.ndarray:
+        shape = tuple(np.atleast_1d(shape))
+        k = int(np.prod(shape[1:]))
+        out = self.z[:, self.used : self.used + k].reshape(shape)
+        self.used += k
+        return out
 
 
 def _batch_step_inputs(o, prev_a, prev_r, prev_action_reward: bool) -> torch.Tensor:

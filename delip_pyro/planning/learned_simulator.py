@@ -1,4 +1,4 @@
-"""A :class:`~delip_pyro.simulator.Simulator` built from a fitted model (DELIP's learned POMDP).
+"""A :class:`~delip_pyro.planning.simulator.Simulator` built from a fitted model (DELIP's learned POMDP).
 
 The model is any torch module with Gaussian prior, transition, observation and reward heads
 (:class:`FittedModel`); nothing here imports Pyro. Batched numpy calls go through the networks.
@@ -18,7 +18,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from .envs import DoorsConfig
 from .simulator import (DEFAULT_REWARD_THRESHOLDS, DEFAULT_SIGNAL_THRESHOLD, CompiledSimulator,
                         gaussian_log_pdf, normal_sf, reward_class, signal_reward_keys)
 
@@ -241,48 +240,3 @@ def tabulated_step(params, state, action, out, with_key, rng):
         if rng.random() < row2[2 * A * D + 2 * A + j]:
             bits += 1 << j
     return bits * (len(thresholds) + 1) + reward_class(r, thresholds), r
-
-
-class DoorsReferenceModel(nn.Module):
-    """A hand-written "fitted model" of the true doors task (latent = position), for tests and benchmarks.
-
-    It follows :class:`FittedModel`, so DELIP's planner can be checked against the Oracle's.
-    """
-
-    latent_dim = 1
-
-    def __init__(self, config: DoorsConfig | None = None, reward_scale: float = 0.05, open_scale: float = 1e-3):
-        super().__init__()
-        self.config = config or DoorsConfig()
-        self.reward_scale = reward_scale
-        self.open_scale = open_scale
-
-    def prior_params(self):
-        c = self.config
-        return torch.tensor([c.init_mean]), torch.tensor([c.init_std])
-
-    def transition_params(self, s, a):
-        c = self.config
-        direction = torch.where(a == 0, -1.0, torch.where(a == 1, 1.0, 0.0)).to(s.dtype)
-        loc = torch.clamp(s + direction[:, None] * c.step_size, c.x_min, c.x_max)
-        scale = torch.where(a[:, None] == 2, self.open_scale, c.motion_noise).to(s.dtype).expand_as(loc)
-        return loc, scale
-
-    def observation_params(self, s):
-        c = self.config
-        x = s[:, 0]
-        doors = torch.tensor(c.doors, dtype=s.dtype)
-        left = x <= c.x_min + c.wall_signal_width
-        right = x >= c.x_max - c.wall_signal_width
-        door = ((x[:, None] - doors).abs() < c.door_halfwidth).any(-1)
-        loc = torch.stack([left, right, door], -1).to(s.dtype)
-        return loc, torch.full_like(loc, c.obs_noise)
-
-    def reward_params(self, s, a):
-        c = self.config
-        x = s[:, 0]
-        r = torch.where((a == 2) & ((x - c.goal_position).abs() < c.door_halfwidth), c.goal_reward, 0.0)
-        r = torch.where((a == 0) & (x - c.step_size < c.x_min), c.wall_penalty, r)
-        r = torch.where((a == 1) & (x + c.step_size > c.x_max), c.wall_penalty, r)
-        r = r.to(s.dtype)
-        return r, torch.full_like(r, self.reward_scale)

@@ -1,0 +1,113 @@
+"""What model learning optimises: the ELBO (Pyro's ``Trace_ELBO``, or its JIT twin), the sleep term of
+wake-sleep, the schedules that scale them early on, and the held-out ELBO that training reports.
+
+The wake-sleep objective trains the model by the ELBO and the guide by the sleep phase: maximise
+``log q`` of trajectories the current model simulates for the batch's actions.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from pyro.infer import SVI, JitTrace_ELBO, Trace_ELBO
+
+from ..data import TrajectoryDataset, data_tensors
+from ..errors import TrainingError
+
+
+def ramp(epoch: int, start: float, epochs: int) -> float:
+    """A schedule factor rising linearly from ``start`` at epoch 0 to 1 at ``epochs`` (1 throughout
+    if ``epochs`` is 0): KL annealing and deterministic annealing."""
+    if epochs == 0:
+        return 1.0
+    return min(1.0, start + (1.0 - start) * epoch / epochs)
+
+
+def elbo_svi(model_fn: Callable, guide_fn: Callable, optim, jit: bool = False) -> SVI:
+    """SVI on the ELBO alone: model and guide both follow its gradient (the paper's objective)."""
+    return SVI(model_fn, guide_fn, optim, JitTrace_ELBO() if jit else Trace_ELBO())
+
+
+def wake_sleep_svi(model_fn: Callable, guide_fn: Callable, optim, sleep_loss: Callable, sleep_weight: float = 1.0) -> SVI:
+    """SVI whose step backpropagates the ELBO and ``sleep_weight`` times ``sleep_loss(act, n_total)``,
+    and reports the ELBO's loss. ``guide_fn`` decides whether the ELBO's gradient reaches the guide."""
+    elbo = Trace_ELBO()
+
+    def loss_and_grads(model, guide, obs, act, index, annealing, temper, rew=None, *, n_total):
+        elbo_loss = elbo.differentiable_loss(model, guide, obs, act, index, annealing, temper, rew, n_total=n_total)
+        (elbo_loss + sleep_weight * sleep_loss(act, n_total)).backward()
+        return elbo_loss.detach()
+
+    return SVI(model_fn, guide_fn, optim, loss=elbo.differentiable_loss, loss_and_grads=loss_and_grads)
+
+
+def sleep_term(model, guide, actions: torch.Tensor, with_rewards: bool = True) -> torch.Tensor:
+    """``-log q(s | o, r, a)`` per trajectory ``[B]`` of episodes the model simulates for the action
+    sequences ``actions [B, T]``: the sleep phase's loss. Gradients reach the guide only."""
+    states, obs, rew = model.simulate(actions, with_rewards=with_rewards and guide.config.reward_input)
+    return -guide.log_prob(states, obs, actions, rew)
+
+
+def fit_guide(
+    model, guide, actions: torch.Tensor, steps: int, batch_size: int = 100, lr: float = 3e-3, with_rewards: bool = True,
+    on_step=None,
+) -> list[float]:
+    """Train only the guide against a fixed model by the sleep objective: each step simulates
+    ``batch_size`` episodes for action sequences drawn from ``actions [N, T]`` and maximises
+    ``log q`` of their states. Returns the loss per step (nats per time step); ``on_step(loss)`` is
+    called after each."""
+    opt = torch.optim.Adam(guide.parameters(), lr=lr)
+    losses = []
+    for _ in range(steps):
+        act = actions[torch.randint(0, len(actions), (batch_size,))]
+        loss = sleep_term(model, guide, act, with_rewards).mean() / act.shape[1]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+        if on_step is not None:
+            on_step(losses[-1])
+    return losses
+
+
+@torch.no_grad()
+def evaluate_elbo(
+    model,
+    guide,
+    data: TrajectoryDataset,
+    seed: int = 0,
+    batch_size: int = 100,
+    use_rewards: bool | None = None,
+    num_particles: int = 1,
+) -> float:
+    """Held-out ELBO in nats per trajectory step (higher is better); deterministic for a seed.
+
+    ``use_rewards`` (default: when the data hold rewards) switches the reward site; pass False for
+    a reward-free (pretrain) model, whose reward net was never trained.
+    """
+    if use_rewards is None:
+        use_rewards = data.has_rewards
+    device = next(model.parameters()).device
+    obs, act, rew = data_tensors(data, device, with_rewards=True)
+    if use_rewards and rew is None:
+        raise TrainingError("evaluate_elbo: use_rewards=True but the data hold no rewards")
+    state = torch.get_rng_state()
+    torch.manual_seed(seed)
+    elbo = Trace_ELBO(num_particles=num_particles)
+    total = 0.0
+    n, T = act.shape
+    try:
+        for start in range(0, n, batch_size):
+            sl = slice(start, start + batch_size)
+            r = rew[sl] if rew is not None else None
+            total += elbo.loss(
+                lambda o, a, r: model.model(o, a, r if use_rewards else None, register=False),
+                lambda o, a, r: guide.guide(o, a, r, register=False),
+                obs[sl],
+                act[sl],
+                r,
+            )
+    finally:
+        torch.set_rng_state(state)
+    return -total / (n * T)

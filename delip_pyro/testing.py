@@ -1,0 +1,94 @@
+"""Reference fixtures for tests and benchmarks: models of the doors task that are known to be right.
+
+:class:`DoorsReferenceModel` is a hand-written fitted model (latent = position) that the planner can
+be checked with against the Oracle; :func:`fit_reference_model` makes a 1-D ``DelipModel`` such a
+model, to test guides and posteriors apart from model learning.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .data import TrajectoryDataset
+from .envs import DoorsConfig
+
+
+class DoorsReferenceModel(nn.Module):
+    """A hand-written "fitted model" of the true doors task (latent = position), for tests and benchmarks.
+
+    It follows :class:`FittedModel`, so DELIP's planner can be checked against the Oracle's.
+    """
+
+    latent_dim = 1
+
+    def __init__(self, config: DoorsConfig | None = None, reward_scale: float = 0.05, open_scale: float = 1e-3):
+        super().__init__()
+        self.config = config or DoorsConfig()
+        self.reward_scale = reward_scale
+        self.open_scale = open_scale
+
+    def prior_params(self):
+        c = self.config
+        return torch.tensor([c.init_mean]), torch.tensor([c.init_std])
+
+    def transition_params(self, s, a):
+        c = self.config
+        direction = torch.where(a == 0, -1.0, torch.where(a == 1, 1.0, 0.0)).to(s.dtype)
+        loc = torch.clamp(s + direction[:, None] * c.step_size, c.x_min, c.x_max)
+        scale = torch.where(a[:, None] == 2, self.open_scale, c.motion_noise).to(s.dtype).expand_as(loc)
+        return loc, scale
+
+    def observation_params(self, s):
+        c = self.config
+        x = s[:, 0]
+        doors = torch.tensor(c.doors, dtype=s.dtype)
+        left = x <= c.x_min + c.wall_signal_width
+        right = x >= c.x_max - c.wall_signal_width
+        door = ((x[:, None] - doors).abs() < c.door_halfwidth).any(-1)
+        loc = torch.stack([left, right, door], -1).to(s.dtype)
+        return loc, torch.full_like(loc, c.obs_noise)
+
+    def reward_params(self, s, a):
+        c = self.config
+        x = s[:, 0]
+        r = torch.where((a == 2) & ((x - c.goal_position).abs() < c.door_halfwidth), c.goal_reward, 0.0)
+        r = torch.where((a == 0) & (x - c.step_size < c.x_min), c.wall_penalty, r)
+        r = torch.where((a == 1) & (x + c.step_size > c.x_max), c.wall_penalty, r)
+        r = r.to(s.dtype)
+        return r, torch.full_like(r, self.reward_scale)
+
+
+def fit_reference_model(model, data: TrajectoryDataset, steps: int = 1500, lr: float = 3e-3, seed: int = 0) -> float:
+    """Make a 1-D ``DelipModel`` a known-good model of the task: prior and linear transition set to the
+    true ones (latent = position), observation and reward nets regressed on the data's true
+    positions, then frozen. For testing guides and posteriors apart from model learning. Returns the
+    final negative log-likelihood per step of the regression."""
+    if model.latent_dim != 1 or model.config.transition != "linear":
+        raise ValueError("fit_reference_model needs a 1-D model with the linear transition")
+    env = data.env_config
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.as_tensor(data.positions.reshape(-1, 1), dtype=torch.float32)
+    o = torch.as_tensor(data.observations.reshape(-1, 3), dtype=torch.float32)
+    a = torch.as_tensor(data.actions.reshape(-1), dtype=torch.long)
+    r = torch.as_tensor(data.rewards.reshape(-1), dtype=torch.float32)
+    with torch.no_grad():
+        model.prior_loc.fill_(env.init_mean)
+        model.prior_log_var.fill_(2 * math.log(env.init_std))
+        model.transition.A.fill_(1.0)
+        model.transition.offset.copy_(torch.tensor([[-env.step_size], [env.step_size], [0.0]]))
+        model.transition.log_var.fill_(2 * math.log(max(env.motion_noise, 1e-2)))
+    opt = torch.optim.Adam(list(model.observation.parameters()) + list(model.reward.parameters()), lr=lr)
+    for _ in range(steps):
+        idx = torch.randint(0, len(x), (512,), generator=gen)
+        ol, os_ = model.observation_params(x[idx])
+        rl, rs = model.reward_params(x[idx], a[idx])
+        nll = -(torch.distributions.Normal(ol, os_).log_prob(o[idx]).sum(-1) + torch.distributions.Normal(rl, rs).log_prob(r[idx])).mean()
+        opt.zero_grad()
+        nll.backward()
+        opt.step()
+    model.requires_grad_(False)
+    model.train(False)
+    return float(nll.detach())
