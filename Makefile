@@ -23,9 +23,10 @@ test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
 
 # the slow checks also exercise the optional extras (pomdp-py for the planner benchmark, Ray)
+# and the research probes (research/tests)
 test-slow: $(STAMP)
 	$(PY) -m pip install --quiet -e ".[test,bench,ray]"
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -m slow tests research/tests
 
 # the main job end to end on small settings (a few minutes): data, a model, its diagnostic,
 # planning with it and with the Oracle, and a tiny sweep of the paper's experiment

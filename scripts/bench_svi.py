@@ -18,8 +18,7 @@ import torch
 from pyro.infer import SVI, JitTrace_ELBO, Trace_ELBO
 from pyro.optim import ClippedAdam
 
-from delip_pyro.data import BalancedBatchSampler, collect_random
-from delip_pyro.data import data_tensors
+from delip_pyro.data import BalancedBatchSampler, collect_random, data_tensors
 from delip_pyro.inference.guide import GuideConfig
 from delip_pyro.inference.loading import build
 from delip_pyro.inference.model import ModelConfig

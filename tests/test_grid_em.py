@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from delip_pyro.data import collect_random
-from delip_pyro.data import data_tensors
+from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.diagnostics.regions import on_centres
 from delip_pyro.envs import DoorsPOMDP
 from delip_pyro.inference.init.grid_em import (

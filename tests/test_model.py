@@ -7,8 +7,7 @@ import pytest
 import torch
 from pyro import poutine
 
-from delip_pyro.data import collect_random
-from delip_pyro.data import data_tensors
+from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.inference.guide import GuideConfig
 from delip_pyro.inference.loading import build
 from delip_pyro.inference.model import ModelConfig

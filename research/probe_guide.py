@@ -6,8 +6,8 @@ freezes it, trains only the guide by SVI, and prints the posterior's error again
 positions on fresh episodes. It separates "the guide cannot infer" from "the model did not learn"
 when a full training run fails to find the doors.
 
-    python scripts/probe_guide.py --seed 0 --steps 1200 --combiner residual
-    python scripts/probe_guide.py --seed 0 --steps 3000 --batch 100 --elbo-weight 0 --sleep-weight 1   # sleep phase only
+    python research/probe_guide.py --seed 0 --steps 1200 --combiner residual
+    python research/probe_guide.py --seed 0 --steps 3000 --batch 100 --elbo-weight 0 --sleep-weight 1   # sleep phase only
 """
 
 from __future__ import annotations

@@ -6,12 +6,12 @@ inductive bias). Baum-Welch fits the maps exactly; the held-out log-likelihood o
 beside that of the task's own signals under the same moves. Where the fit ends below the truth,
 the likelihood landscape has local optima even with exact inference and the right dynamics.
 
-    python scripts/probe_grid_em.py --seed 0                 # linear moves, as the paper's model
-    python scripts/probe_grid_em.py --seed 0 --clip 15       # moves clipped at the walls
-    python scripts/probe_grid_em.py --seed 0 --init truth --smooth-start 0   # start at the task's signals
+    python research/probe_grid_em.py --seed 0                 # linear moves, as the paper's model
+    python research/probe_grid_em.py --seed 0 --clip 15       # moves clipped at the walls
+    python research/probe_grid_em.py --seed 0 --init truth --smooth-start 0   # start at the task's signals
 
-    python scripts/probe_grid_em.py --seed 1 --clip 15 --init truth --smooth-start 0 --init-scale 0.9
-    python scripts/probe_grid_em.py --seed 1 --learn-moves --restarts 4 --episodes 1000
+    python research/probe_grid_em.py --seed 1 --clip 15 --init truth --smooth-start 0 --init-scale 0.9
+    python research/probe_grid_em.py --seed 1 --learn-moves --restarts 4 --episodes 1000
 
 ``--smooth-start`` blurs the maps after each M-step with a Gaussian kernel whose width falls to 0
 over ``--smooth-iters`` (coarse to fine). ``--init-scale`` / ``--init-shift`` start at the task's
@@ -19,7 +19,7 @@ maps stretched or shifted (how wide is the truth's basin?). ``--learn-moves`` le
 shift as well; ``--restarts`` keeps the best training likelihood of several initialisations.
 ``--anchored-first N`` fits the first N iterations on the episodes that touch a wall (a wall signal
 above 0.5), which hold an absolute position; ``--grow-from`` starts from a few episodes and doubles
-them. Measured results: README, model section, "Session 4".
+them. Measured results: docs/findings.md#why-the-grid-em-start.
 """
 
 from __future__ import annotations
@@ -32,8 +32,7 @@ import numpy as np
 import torch
 
 from delip_pyro import __version__
-from delip_pyro.data import collect_random
-from delip_pyro.data import data_tensors
+from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.diagnostics.alignment import align
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET
 from delip_pyro.diagnostics.regions import count_doors, goal_reward_peaks, on_centres

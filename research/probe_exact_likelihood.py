@@ -3,10 +3,10 @@
 The latent is discretised on a fixed grid, so the marginal likelihood ``log p(o, r | a)`` of a
 trajectory is exact (forward algorithm, ``[batch, grid]`` per step) and differentiable: no guide,
 no ELBO. If this fit also misses the doors, the failure lies in the model's likelihood landscape and
-its initialisation, not in amortised inference (compare ``scripts/probe_guide.py``).
+its initialisation, not in amortised inference (compare ``research/probe_guide.py``).
 
-    python scripts/probe_exact_likelihood.py --seed 0 --budget-s 600
-    python scripts/probe_exact_likelihood.py --seed 0 --budget-s 600 --init true-dynamics --fix-A
+    python research/probe_exact_likelihood.py --seed 0 --budget-s 600
+    python research/probe_exact_likelihood.py --seed 0 --budget-s 600 --init true-dynamics --fix-A
 
 The diagnostic aligns the filtering means with the true positions of fresh episodes (affine) and
 counts the doors of the observation model along the position grid, as ``delip evaluate-model`` does.
@@ -22,8 +22,7 @@ import numpy as np
 import torch
 
 from delip_pyro import __version__
-from delip_pyro.data import collect_random
-from delip_pyro.data import data_tensors
+from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.diagnostics.alignment import align
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET
 from delip_pyro.diagnostics.regions import count_doors
@@ -91,8 +90,8 @@ def main(argv=None) -> int:
     torch.manual_seed(args.seed)
     data = collect_random(args.episodes, seed=args.seed)
     obs, act, rew = data_tensors(data)
-    # the settings of the runs in the README: zero offsets unless --init, a learned prior unless
-    # --fix-prior, one clamp value for every part
+    # the settings of the runs in docs/findings.md#is-the-guide-the-bottleneck: zero offsets unless
+    # --init, a learned prior unless --fix-prior, one clamp value for every part
     model = DelipModel(ModelConfig(latent_dim=1, init_action_offset=0.0, learn_prior=True, clamp_transition_log_var=None, net_input_scale=args.net_input_scale))
     model.set_variance_clamp(not args.no_clamp)
     if args.init == "random":
