@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     p.add_argument("--wide-prior-std", type=float, default=0.0,
                    help="with --fix-prior: hold p(s_1) at N(0, this) for the first --wide-prior-steps, then N(0, 5)")
     p.add_argument("--wide-prior-steps", type=int, default=0)
-    p.add_argument("--net-input-scale", type=float, default=1.0, help="ModelConfig.net_input_scale (1: the raw latent, as in the first runs)")
+    p.add_argument("--net-input-scale", type=float, default=1.0, help="ModelConfig.net_input_scale (1: the raw latent)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="also write the result as JSON here")
     p.add_argument("--save-model", default=None, help="also save the fitted model's state_dict here (torch.save)")
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     torch.manual_seed(args.seed)
     data = collect_random(args.episodes, seed=args.seed)
     obs, act, rew = data_tensors(data)
-    # the settings of the runs in docs/findings.md#is-the-guide-the-bottleneck: zero offsets unless
+    # the settings of the runs in docs/findings.md#is-it-the-models-likelihood: zero offsets unless
     # --init, a learned prior unless --fix-prior, one clamp value for every part
     model = DelipModel(ModelConfig(latent_dim=1, init_action_offset=0.0, learn_prior=True, clamp_transition_log_var=None, net_input_scale=args.net_input_scale))
     model.set_variance_clamp(not args.no_clamp)

@@ -5,6 +5,7 @@ mean return over 100 evaluation episodes, beside the uniform random agent on the
 ``--mode full`` (Full-Env), ``rewards-only`` (pretrain on a reward-free dataset, then learn the
 reward from ``--reward-episodes`` episodes), or ``both``. Figures go to stdout and, as JSON, to
 ``--out``. Run benchmarks whose numbers you report alone: ``flock /tmp/delip-bench.lock ...``.
+Measured figures: docs/findings.md#drqn.
 """
 
 from __future__ import annotations

@@ -7,6 +7,7 @@ scored on fresh held-out episodes by ``delip_pyro.diagnostics.quality.evaluate_m
 Training options not given here keep the defaults of ``delip train``; pass others as JSON, e.g.
 ``--train '{"lr": 0.003}' --model '{"latent_dim": 2}'``; the start: ``--init '{"method": "grid-em"}'``
 and the grid EM's settings ``--grid '{"iters": 50}'``. The budget covers the start and SVI together.
+Measured figures: docs/findings.md#why-the-grid-em-start.
 """
 
 from __future__ import annotations

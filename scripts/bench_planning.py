@@ -5,6 +5,7 @@ constant, discount and particle count; pomdp_py is given the reward as part of i
 (state carries the last reward), since its belief update conditions only on observations. Also
 timed: DELIP's planner on a learned simulator, tabulated (compiled) and calling the networks.
 Prints seconds per planning step and mean returns; the last line is ``speedup_vs_pomdp_py: X``.
+Measured figures: docs/findings.md#planning-speed.
 
     flock /tmp/delip-bench.lock .venv/bin/python scripts/bench_planning.py --episodes 10
 """

@@ -4,7 +4,7 @@
 
 An epoch is measured directly (one pass of balanced mini-batches over 8,000 episodes) unless
 --no-epoch. JIT runs under ``torch.jit.optimized_execution(False)`` (the default executor spent
-minutes optimising the unrolled graph).
+minutes optimising the unrolled graph). Measured figures: docs/findings.md#svi-step-time.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The robot-doors core against the spec table (shared/spec/doors.md), position by position."""
+"""The robot-doors core against the task's definition (docs/task.md), position by position."""
 
 import math
 

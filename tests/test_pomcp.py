@@ -11,7 +11,7 @@ LEFT, RIGHT, OPEN = 0, 1, 2
 
 
 class Tiger:
-    """The classic Tiger POMDP written against the simulator protocol (the README's example).
+    """The classic Tiger POMDP written against the simulator protocol (any problem plans through it).
 
     States 0/1 (tiger behind the left/right door); actions 0 listen, 1 open left, 2 open right.
     """

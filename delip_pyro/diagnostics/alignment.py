@@ -61,7 +61,8 @@ def align(states: np.ndarray, positions: np.ndarray, method: str = "affine") -> 
     # the latent of each position: regress the latent on its own position estimate u = coef . [s, 1],
     # not on the true x. A posterior mean is calibrated (E[x | s] = s for the exact one) but shrunk
     # towards the prior where it is unsure, so regressing s on x would underestimate the slope and
-    # misplace every door; on u the map is consistent: coef . [to_latent(x), 1] = x.
+    # misplace every door; on u the map is consistent: coef . [to_latent(x), 1] = x
+    # (docs/findings.md#how-the-diagnostic-aligns-states).
     u = X @ coef
     A = np.stack([u, np.ones_like(u)], axis=1)
     sc, *_ = np.linalg.lstsq(A, s, rcond=None)  # [2, D]

@@ -35,7 +35,8 @@ class DiagnosticConfig:
     k_steps: tuple[int, ...] = (1, 5, 10)
     # the states aligned with position: "guide" (its mean states), "exact" (the model's own exact
     # posterior means on a grid, 1-D latents only: a poor guide cannot hide a good model, nor a good
-    # guide a poor one) or "auto" (exact for a 1-D latent, else the guide's)
+    # guide a poor one) or "auto" (exact for a 1-D latent, else the guide's);
+    # docs/findings.md#how-the-diagnostic-aligns-states
     states: Literal["auto", "guide", "exact"] = "auto"
 
     def to_dict(self) -> dict:

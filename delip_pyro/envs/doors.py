@@ -1,6 +1,6 @@
 """The robot-doors POMDP of the DELIP paper, batched over many robots at once (numpy).
 
-Every value follows ``shared/spec/doors.md``; each is a field of :class:`DoorsConfig`.
+Every value follows the task's definition in ``docs/task.md``; each is a field of :class:`DoorsConfig`.
 The core is stateless: states are arrays of positions ``x`` with shape ``[n]``, so the same
 object serves the Gymnasium wrapper, the data collector and the planner's true simulator.
 """

@@ -78,6 +78,7 @@ PRESETS: dict[str, dict] = {
     # the paper's protocol: every size, 3 seeds, 100 evaluation episodes, 2,000 simulations
     "paper": {"variants": ("full-env", "rewards-only", "changed-reward")},
     # within 45 minutes on a 2-core machine: few sizes, one seed, short training, cheaper planning
+    # (its results: docs/findings.md#the-quick-experiment)
     "quick": {
         "variants": ("full-env", "rewards-only"),
         "train_episodes": (50, 400, 3200),

@@ -28,7 +28,7 @@ class ModelConfig:
     """Architecture of the generative model (paper, "Learning Environment Models")."""
 
     # 1: the grid-EM start (InitConfig) is a 1-D position, and the diagnostic can then align the
-    # model's exact posterior. From a random start D = 2 had done better (README, session 3)
+    # model's exact posterior. From a random start D = 2 had done better (docs/findings.md#what-the-random-start-learns)
     latent_dim: int = 1
     transition: Literal["linear", "gated"] = "linear"  # the paper's is linear; gated = DMM's
     transition_hidden: int = 100  # gated transition only
@@ -36,7 +36,8 @@ class ModelConfig:
     clamp_log_var: float = -3.0  # the paper's clamp value
     # the transition's (and the guide's steps') clamp value; None: clamp_log_var. Tighter than the
     # paper's -3 (sd 0.08 instead of 0.22; the task's motion noise is 0.1), it holds the latent to dead
-    # reckoning while the maps form: the first runs to find doors (README)
+    # reckoning while the maps form, which let SVI from a random start find doors
+    # (docs/findings.md#what-the-random-start-learns)
     clamp_transition_log_var: float | None = -5.0
     clamp_mode: Literal["fix", "floor"] = "fix"  # fix: log-var := clamp; floor: max(log-var, clamp)
     clamp_prior: bool = False  # clamp the prior's variance too (its spread encodes where robots start)
@@ -46,11 +47,13 @@ class ModelConfig:
     init_prior_std: float = 5.0
     # the observation and reward nets read s / net_input_scale: a ReLU net's first-layer kinks start
     # within a few units of 0, so on the latent's scale (positions +-15 at init_prior_std 5) features
-    # far out (outer doors, walls) would have few kinks to use. 1: the raw latent. Measured (README):
-    # with it the latent spans the corridor; without, the map forms in a compressed, two-door world
+    # far out (outer doors, walls) would have few kinks to use. 1: the raw latent. Measured
+    # (docs/findings.md#what-the-random-start-learns): with it the latent spans the corridor; without, the map
+    # forms in a compressed, two-door world
     net_input_scale: float = 5.0
     # False: p(s_1) stays N(0, init_prior_std^2), a gauge that fixes the latent's origin and scale;
     # learned, it shrank with a guide that could not yet place the starts, and pulled them together
+    # (docs/findings.md#what-the-random-start-learns)
     learn_prior: bool = False
     # std of the initial per-action transition offsets. Random ones (std 1) need the transition frozen
     # for the first epochs (TrainConfig.freeze_transition_epochs) while the maps form around a latent

@@ -40,8 +40,9 @@ class NonFiniteLossError(TrainingError):
 @dataclass(frozen=True)
 class TrainConfig:
     """SVI settings. Paper: Adam, batch 100, 5 reward bins, clamp 1,000 epochs. Measured here
-    (README): lr 3e-3 and KL annealing over 20 epochs from 0.1 gave the transition the right action
-    structure within minutes, where lr 1e-3 without annealing did not (lr 1e-2 was unstable)."""
+    (docs/findings.md#what-the-random-start-learns): lr 3e-3 and KL annealing over 20 epochs from 0.1 gave
+    the transition the right action structure within minutes, where lr 1e-3 without annealing did
+    not (lr 1e-2 was unstable)."""
 
     mode: Literal["full", "pretrain", "rewards-only"] = "full"
     max_epochs: int = 10000
@@ -58,12 +59,12 @@ class TrainConfig:
     clamp_epochs: int = 1000  # epochs with every log-variance clamped (see ModelConfig.clamp_mode)
     # epochs at the start with the transition held at its initial values, so the observation and
     # reward maps form around a latent that already moves with the actions ("map first"; needs
-    # nonzero ModelConfig.init_action_offset). 0: off. Measured (README): with it the transition found
-    # left/right opposite with steps near the position's scale
+    # nonzero ModelConfig.init_action_offset). 0: off. Measured (docs/findings.md#what-the-random-start-learns):
+    # with it the transition found left/right opposite with steps near the position's scale
     freeze_transition_epochs: int = 10
     # epochs at the start with the whole model held, only the guide learning. None: every epoch after a
-    # grid-em start (InitConfig), none after a random one. Measured (README, session 5): joint SVI
-    # after the grid-em start raised the held-out ELBO while the model's exact log-likelihood fell
+    # grid-em start (InitConfig), none after a random one. Measured (docs/findings.md#why-is-the-model-held):
+    # joint SVI after the grid-em start raised the held-out ELBO while the model's exact log-likelihood fell
     # from 1.72 to 0.79 nats per step and its 4 doors went; the ELBO's model gradient reads the
     # guide's states, and the guide (R^2 0.5-0.6 of position) is the weaker part
     freeze_model_epochs: int | None = None
@@ -82,8 +83,9 @@ class TrainConfig:
     elbo: Literal["trace", "jit"] = "trace"
     # how the guide learns: "elbo" = the ELBO's own guide gradient (the paper's); "sleep" = the sleep
     # phase of wake-sleep (maximise log q of trajectories the current model simulates for the batch's
-    # actions; the model still learns by Trace_ELBO); "both" = their sum. Measured (README): with the
-    # true model fixed, "sleep" infers position far better; in joint training it did not help.
+    # actions; the model still learns by Trace_ELBO); "both" = their sum. Measured
+    # (docs/findings.md#is-the-guide-the-bottleneck): with the true model fixed, "sleep" infers position far
+    # better; in joint training it did not help.
     guide_objective: Literal["elbo", "sleep", "both"] = "elbo"
     sleep_weight: float = 1.0  # weight of the sleep term for "both" (unused by "sleep": that term alone trains the guide)
     num_threads: int = 1

@@ -97,7 +97,7 @@ _P_XMIN, _P_XMAX, _P_STEP, _P_MNOISE, _P_GOAL, _P_HW, _P_WALLW, _P_RGOAL, _P_RWA
 
 @nb.njit(cache=True)
 def doors_step(params, state, action, out, with_key, rng):
-    """One true doors step for one robot (spec ``shared/spec/doors.md``), compiled."""
+    """One true doors step for one robot (the task of ``docs/task.md``), compiled."""
     p = params[0]  # one array: scalars, then the doors, then the reward thresholds (see compiled())
     x = state[0]
     r = 0.0

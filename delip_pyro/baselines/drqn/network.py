@@ -46,7 +46,7 @@ class DRQNConfig:
     huber: bool = True
     grad_clip: float = 10.0  # max gradient norm; 0 turns clipping off
     sampler: Literal["uniform", "balanced"] = "uniform"
-    freeze_body: bool = True  # Rewards-Only: train only the new head on the pretrained body (measured better)
+    freeze_body: bool = True  # Rewards-Only: train only the new head on the pretrained body (measured better: docs/findings.md#drqn)
     holdout_fraction: float = 0.1
     eval_every: int = 250  # epochs between held-out TD-loss evaluations
     patience: int = 0  # stop after this many evaluations without improvement; 0: never

@@ -2,10 +2,10 @@
 
 The latent is a position on a grid, each action shifts it by a learned amount, and the observation
 and reward means are free per grid cell: exact inference, no network. From a flat start EM lands in
-a compressed world with doors missing (README, "Session 4"); rebuilding the maps by dead reckoning
+a compressed world with doors missing (docs/findings.md#why-the-grid-em-start); rebuilding the maps by dead reckoning
 from the two landmark signals (the walls), once EM has found the moves, finds the task's world.
 :mod:`.start` uses the fit as the DELIP model's start; the probe
-``scripts/probe_grid_em.py`` explores it.
+``research/probe_grid_em.py`` explores it.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ class GridEMError(ValueError):
 @dataclass(frozen=True)
 class GridEMConfig:
     """Settings of the grid EM. Defaults: the configuration that found all 4 doors and the goal
-    reward on 5 of 5 seeds (README, "Session 4"), with moves learned from data."""
+    reward on 5 of 5 seeds (docs/findings.md#why-the-grid-em-start), with moves learned from data."""
 
     points: int = 81
     half_width: float = 20.0  # the grid spans [-half_width, half_width]; its edges bound the latent

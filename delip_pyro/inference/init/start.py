@@ -1,12 +1,13 @@
 """An informed start for the DELIP model and guide: a grid-EM fit, regressed into the networks.
 
 SVI from a random start lands in the "missing door" optimum on most seeds, and so does exact EM on a
-grid from a flat start: the optimum is the likelihood's, not the guide's (README, "Session 4"). EM
+grid from a flat start: the optimum is the likelihood's, not the guide's (docs/findings.md#why-the-grid-em-start). EM
 on a grid whose maps are rebuilt once from the landmark signals (:mod:`.grid_em`) finds
 the world. This module carries such a fit into the model: the latent's first coordinate is the
 grid's position, the linear transition moves it by the learned shifts, the observation and reward
 nets are regressed on the per-cell maps, and the guide learns by the sleep phase against that model
-(:func:`~delip_pyro.inference.objectives.fit_guide`) before SVI trains everything jointly.
+(:func:`~delip_pyro.inference.objectives.fit_guide`). SVI then trains the guide with the model held
+(docs/findings.md#why-is-the-model-held).
 """
 
 from __future__ import annotations
@@ -34,8 +35,8 @@ class InitConfig:
     """How the model and guide start before SVI. ``grid-em``: from a grid-EM fit of the first
     ``episodes`` training episodes (its settings: :class:`~delip_pyro.inference.init.grid_em.GridEMConfig`)."""
 
-    # grid-em: measured (README, session 5) to find all 4 doors and the goal reward where SVI from a
-    # random start found them on 1 seed of 5
+    # grid-em: measured (docs/findings.md#why-the-grid-em-start) to find all 4 doors and the goal reward where
+    # SVI from a random start found them on 1 seed of 5
     method: Literal["random", "grid-em"] = "grid-em"
     episodes: int = 2000  # training episodes the grid EM fits (more: slower, a few minutes per 2,000)
     regress_steps: int = 3000  # Adam steps fitting the observation and reward nets to the maps
