@@ -4,7 +4,8 @@ scored on fresh held-out episodes by ``delip_pyro.diagnostics.quality.evaluate_m
 
     flock /tmp/delip-bench.lock python scripts/bench_model_quality.py --seeds 0 1 2 3 4 --budget-s 900 --out runs/quality
 
-Training options not given here keep the defaults of ``delip train``; pass others as JSON, e.g.
+Training options not given here keep the defaults of ``delip train``, except that the budget, not
+a step limit, ends training; pass others as JSON, e.g.
 ``--train '{"lr": 0.003}' --model '{"latent_dim": 2}'``; the start: ``--init '{"method": "grid-em"}'``
 and the grid EM's settings ``--grid '{"iters": 50}'``. The budget covers the start and SVI together.
 Measured figures: docs/findings.md#why-the-grid-em-start.
@@ -49,7 +50,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
     out = Path(args.out)
-    tc = TrainConfig(**{"time_budget_s": args.budget_s, **json.loads(args.train)})
+    # the wall-clock budget alone ends training (no step limit) unless --train sets one
+    tc = TrainConfig(**{"time_budget_s": args.budget_s, "max_steps": 0, **json.loads(args.train)})
     mc, gc = ModelConfig(**json.loads(args.model)), GuideConfig(**json.loads(args.guide))
     ic, grc = InitConfig(**json.loads(args.init)), GridEMConfig(**json.loads(args.grid))
     rows = []

@@ -191,3 +191,29 @@ def test_a_fixed_prior_stays_put_and_tempering_is_logged(data, tmp_path):
     tr.run()
     assert torch.equal(loc, tr.model.prior_loc) and torch.equal(log_var, tr.model.prior_log_var)
     assert [round(h["likelihood_scale"], 6) for h in tr.history] == [0.2, 0.6, 1.0]
+
+
+def test_the_defaults_bound_a_run_and_say_so():
+    # `delip train --data D --seed 0 --out M` alone: a step limit ends it, whatever the epochs
+    from delip_pyro.cli import build_parser
+    from delip_pyro.config import dataclass_from_arguments
+
+    args = build_parser("train").parse_args(["train", "--data", "d.npz", "--seed", "0", "--out", "m.pt"])
+    config = dataclass_from_arguments(TrainConfig, args)
+    assert config == TrainConfig() and config.max_steps == 5000 and config.max_epochs == 10000
+    assert config.stopping_rule().startswith("training stops at 5,000 SVI steps, 10,000 epochs")
+    assert TrainConfig(max_steps=0, patience=0).stopping_rule().startswith("training stops at 10,000 epochs (override with")
+
+
+def test_train_command_prints_the_stopping_rule_first(data, tmp_path, capsys):
+    from delip_pyro.cli import main
+
+    data.save(tmp_path / "d.npz")
+    argv = ["train", "--data", str(tmp_path / "d.npz"), "--seed", "0", "--out", str(tmp_path / "m.pt"), "--init-method", "random",
+            "--max-steps", "4", "--batch-size", "10", "--eval-episodes", "5", "--no-progress"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    first, _, summary = out.partition("\n")
+    assert first == ("training stops at 4 SVI steps, 10,000 epochs or 100 epochs without a better held-out ELBO, "
+                     "whichever comes first (override with --max-epochs / --max-steps / --time-budget-s)")
+    assert '"stop_reason": "max_steps (4) reached"' in summary

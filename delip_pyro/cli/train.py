@@ -37,7 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Train (or resume) and print the run's summary as JSON."""
     check_output(args.out, args.force, args.resume)
+    config = dataclass_from_arguments(TrainConfig, args)
     data = TrajectoryDataset.load(args.data)
+    print(config.stopping_rule(), flush=True)
     try:
         trainer = Trainer(
             data,
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
             args.seed,
             dataclass_from_arguments(ModelConfig, args, prefix="model"),
             dataclass_from_arguments(GuideConfig, args, prefix="guide"),
-            dataclass_from_arguments(TrainConfig, args),
+            config,
             pretrained=args.pretrained,
             resume=args.resume,
             force=args.force,

@@ -46,7 +46,10 @@ class TrainConfig:
 
     mode: Literal["full", "pretrain", "rewards-only"] = "full"
     max_epochs: int = 10000
-    max_steps: int = 0  # stop at the first epoch end with at least this many SVI steps; 0: none
+    # stop at the first epoch end with at least this many SVI steps; 0: none. The default bounds a
+    # run: about 12 minutes on 8,000 episodes (the grid-EM start's 3 minutes, then 0.11 s per step,
+    # on one core); the paper's 10,000 epochs need --max-steps 0
+    max_steps: int = 5000
     time_budget_s: float = 0.0  # wall-clock budget in seconds (a safety net: it makes results load-dependent); 0: none
     batch_size: int = 100
     n_bins: int = 5  # balanced mini-batches over return bins (the paper's sampler)
@@ -120,6 +123,18 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def stopping_rule(self) -> str:
+        """One line saying when training stops (whichever limit comes first) and how to change it."""
+        limits = [f"{self.max_epochs:,} epochs"]
+        if self.max_steps:
+            limits.insert(0, f"{self.max_steps:,} SVI steps")
+        if self.time_budget_s:
+            limits.append(f"{self.time_budget_s:,.0f} s")
+        if self.patience:
+            limits.append(f"{self.patience} epochs without a better held-out ELBO")
+        rule = limits[0] if len(limits) == 1 else f"{', '.join(limits[:-1])} or {limits[-1]}, whichever comes first"
+        return f"training stops at {rule} (override with --max-epochs / --max-steps / --time-budget-s)"
 
 
 def _check_finite_data(obs, act, rew) -> None:
