@@ -73,3 +73,26 @@ def test_console_script_and_module_entry_point(tmp_path):
     r = subprocess.run([sys.executable, "-m", "delip_pyro", "info", str(out)], capture_output=True, text=True)
     assert r.returncode == 0 and "3 episodes x 100 steps" in r.stdout
 
+
+
+def test_help_and_info_import_neither_torch_nor_pyro(tmp_path):
+    out = tmp_path / "d.npz"
+    assert main(["collect", "--episodes", "3", "--seed", "0", "--out", str(out)]) == 0
+    code = (
+        "import contextlib, io, sys; from delip_pyro.cli import build_parser, main\n"
+        "help_text = build_parser().format_help()\n"
+        "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
+        "    main(['--help'])\n"
+        "assert main(['info', sys.argv[1]]) == 0 and 'experiment' in help_text\n"
+        "print(sorted(m for m in ('torch', 'pyro') if m in sys.modules))"
+    )
+    r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "3 episodes x 100 steps" in r.stdout and r.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_each_command_has_its_options_in_its_own_help():
+    r = subprocess.run([sys.executable, "-m", "delip_pyro", "train", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "--max-steps" in r.stdout and "--model-latent-dim" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "delip_pyro", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "drqn-train" in r.stdout and "--max-steps" not in r.stdout
