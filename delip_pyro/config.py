@@ -23,12 +23,11 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, prefix: 
     """Add an option for every field of dataclass ``cls``, defaulting to the field's default.
 
     ``prefix`` namespaces the options (``--env-motion-noise``) when several configs share a parser.
+    Fields marked ``metadata={"cli": False}`` get no option (they keep their default).
     """
     group = parser.add_argument_group(title or cls.__name__)
     hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        if not f.init:
-            continue
+    for f in _cli_fields(cls):
         name = "--" + (prefix + "-" if prefix else "") + f.name.replace("_", "-")
         dest = (prefix + "_" if prefix else "") + f.name
         hint = hints[f.name]
@@ -60,12 +59,15 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, prefix: 
 def dataclass_from_arguments(cls: type[T], args: argparse.Namespace, prefix: str = "") -> T:
     """Build ``cls`` from the options that :func:`add_dataclass_arguments` added."""
     values = {}
-    for f in dataclasses.fields(cls):
-        if not f.init:
-            continue
+    for f in _cli_fields(cls):
         dest = (prefix + "_" if prefix else "") + f.name
         value = getattr(args, dest)
         if isinstance(value, list):
             value = tuple(value)
         values[f.name] = value
     return cls(**values)
+
+
+def _cli_fields(cls: type) -> list[dataclasses.Field]:
+    """The fields of dataclass ``cls`` that are set on the command line."""
+    return [f for f in dataclasses.fields(cls) if f.init and f.metadata.get("cli", True)]

@@ -31,10 +31,12 @@ class DatasetError(ValueError):
 
 @dataclass
 class TrajectoryDataset:
-    """Trajectories of the robot-doors task.
+    """Trajectories of the robot-doors task (or of any task with ``K`` signals and ``A`` actions).
 
-    observations ``[N, T, 3]`` float32, actions ``[N, T]`` int64, rewards ``[N, T]`` float32 or
-    ``None`` (a reward-free dataset, for pretraining), positions ``[N, T]`` float32.
+    observations ``[N, T, K]`` float32, actions ``[N, T]`` int64 in ``0..A-1``, rewards ``[N, T]``
+    float32 or ``None`` (a reward-free dataset, for pretraining), positions ``[N, T]`` float32.
+    ``K`` and ``A`` are ``metadata["obs_dim"]`` and ``metadata["n_actions"]``, the doors task's 3 and 3
+    when absent.
     """
 
     observations: np.ndarray
@@ -44,7 +46,7 @@ class TrajectoryDataset:
     metadata: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        problem = _check_arrays(self.observations, self.actions, self.rewards, self.positions)
+        problem = _check_arrays(self.observations, self.actions, self.rewards, self.positions, self.obs_dim, self.n_actions)
         if problem:
             raise DatasetError(f"invalid dataset: {problem}")
 
@@ -55,6 +57,16 @@ class TrajectoryDataset:
     @property
     def n_steps(self) -> int:
         return self.observations.shape[1]
+
+    @property
+    def obs_dim(self) -> int:
+        """Signals per observation, ``K`` (the doors task's unless the metadata say otherwise)."""
+        return int(self.metadata.get("obs_dim", OBS_DIM))
+
+    @property
+    def n_actions(self) -> int:
+        """Actions of the task, ``A`` (the doors task's unless the metadata say otherwise)."""
+        return int(self.metadata.get("n_actions", N_ACTIONS))
 
     @property
     def has_rewards(self) -> bool:
@@ -143,7 +155,8 @@ class TrajectoryDataset:
         if missing:
             raise DatasetError(f"{path}: missing arrays {missing}")
         problem = _check_arrays(
-            contents["observations"], contents["actions"], contents.get("rewards"), contents["positions"]
+            contents["observations"], contents["actions"], contents.get("rewards"), contents["positions"],
+            int(meta.get("obs_dim", OBS_DIM)), int(meta.get("n_actions", N_ACTIONS)),
         )
         if problem:
             raise DatasetError(f"{path}: {problem}")
@@ -158,7 +171,7 @@ class TrajectoryDataset:
     def summary(self) -> dict:
         """Episodes, steps, reward statistics and metadata, for ``delip info``."""
         out = {"episodes": self.n_episodes, "steps": self.n_steps, "has_rewards": self.has_rewards}
-        counts = np.bincount(self.actions.ravel(), minlength=N_ACTIONS)
+        counts = np.bincount(self.actions.ravel(), minlength=self.n_actions)
         out["action_fractions"] = (counts / max(1, counts.sum())).round(4).tolist()
         if self.rewards is not None:
             ret = self.returns()
@@ -172,10 +185,11 @@ class TrajectoryDataset:
         return out
 
 
-def _check_arrays(obs, actions, rewards, positions) -> str | None:
-    """The first problem with a set of arrays, or None when they form a valid dataset."""
-    if obs.ndim != 3 or obs.shape[2] != OBS_DIM:
-        return f"observations must have shape [N, T, {OBS_DIM}], got {list(obs.shape)}"
+def _check_arrays(obs, actions, rewards, positions, obs_dim: int = OBS_DIM, n_actions: int = N_ACTIONS) -> str | None:
+    """The first problem with a set of arrays (``obs_dim`` signals, actions in ``0..n_actions-1``),
+    or None when they form a valid dataset."""
+    if obs.ndim != 3 or obs.shape[2] != obs_dim:
+        return f"observations must have shape [N, T, {obs_dim}], got {list(obs.shape)}"
     n, t = obs.shape[:2]
     if n < 1 or t < 1:
         return f"a dataset needs at least one episode of one step, got shape {list(obs.shape)}"
@@ -187,10 +201,10 @@ def _check_arrays(obs, actions, rewards, positions) -> str | None:
             return f"{name} must have shape [N, T] = {[n, t]} like the observations, got {list(arr.shape)}"
     if not np.issubdtype(actions.dtype, np.integer):
         return f"actions must be integers, got dtype {actions.dtype}"
-    bad = (actions < 0) | (actions >= N_ACTIONS)
+    bad = (actions < 0) | (actions >= n_actions)
     if bad.any():
         i, j = np.argwhere(bad)[0]
-        return f"actions must lie in 0..{N_ACTIONS - 1}; episode {i}, step {j} holds {actions[i, j]}"
+        return f"actions must lie in 0..{n_actions - 1}; episode {i}, step {j} holds {actions[i, j]}"
     floats = {"observations": obs, "positions": positions}
     if rewards is not None:
         floats["rewards"] = rewards

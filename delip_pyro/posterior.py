@@ -67,7 +67,9 @@ def posterior_inference_data(
     r_loc, r_scale = model.reward_params(flat, _repeat(act, k).reshape(-1))
     r_draw = r_loc + r_scale * torch.randn(r_loc.shape, generator=gen)
     shape = (n_chains, n_draws, B, T)
-    coords = {"episode": idx, "time": np.arange(T), "latent": np.arange(D), "signal": list(SIGNAL_NAMES)}
+    K = o_loc.shape[-1]
+    signals = list(SIGNAL_NAMES) if K == len(SIGNAL_NAMES) else [f"signal_{k}" for k in range(K)]
+    coords = {"episode": idx, "time": np.arange(T), "latent": np.arange(D), "signal": signals}
     dims = {
         "latent_path": ["episode", "time", "latent"],
         "observations": ["episode", "time", "signal"],
@@ -76,7 +78,7 @@ def posterior_inference_data(
         "actions": ["episode", "time"],
     }
     observed = {"observations": data.observations[idx]}
-    predictive = {"observations": o_draw.reshape(shape + (3,)).numpy()}
+    predictive = {"observations": o_draw.reshape(shape + (K,)).numpy()}
     if rew is not None:
         observed["rewards"] = data.rewards[idx]
         predictive["rewards"] = r_draw.reshape(shape).numpy()

@@ -74,7 +74,7 @@ def k_step_accuracy(model, states: torch.Tensor, observations: torch.Tensor, act
     for j in range(k):
         s, _ = model.transition_params(s, actions[:, j : T - k + j].reshape(-1))
     pred = model.observation_params(s)[0] > threshold
-    true = observations[:, k:].reshape(-1, 3) > threshold
+    true = observations[:, k:].reshape(-1, observations.shape[-1]) > threshold
     return float((pred == true).all(-1).float().mean())
 
 

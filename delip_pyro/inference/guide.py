@@ -27,7 +27,6 @@ from pyro.distributions import TorchDistribution, constraints
 from torch import nn
 from torch.nn import functional as F
 
-from ..envs import N_ACTIONS, OBS_DIM
 from .mixture import MixtureOfDiagNormals
 from .model import ModelConfig, clamped_scale
 
@@ -62,13 +61,16 @@ class DelipGuide(nn.Module):
     def __init__(self, latent_dim: int, config: GuideConfig | None = None, model_config: ModelConfig | None = None):
         super().__init__()
         self.config = config = config or GuideConfig()
+        # the clamp's value, mode and bounds, and the task's sizes
+        self.model_config = model_config = model_config or ModelConfig(latent_dim=latent_dim)
         self.latent_dim = D = latent_dim
+        self.n_actions = A = model_config.n_actions
         K, H = config.n_components, config.combiner_hidden
-        n_in = OBS_DIM + N_ACTIONS + (1 if config.reward_input else 0)
+        n_in = model_config.obs_dim + A + (1 if config.reward_input else 0)
         self.rnn = nn.LSTM(n_in, config.rnn_hidden, batch_first=True, bidirectional=True)
         self.s0 = nn.Parameter(torch.zeros(D))
         self.in_summary = nn.Linear(2 * config.rnn_hidden, H)
-        self.in_action = nn.Linear(N_ACTIONS + 1, H, bias=False)  # a_{t-1} one-hot, or "none" at t=1
+        self.in_action = nn.Linear(A + 1, H, bias=False)  # a_{t-1} one-hot, or "none" at t=1
         self.in_state = nn.Linear(D, H, bias=False)  # used by the "full" combiner only
         self.out = nn.Linear(H, K + 2 * K * D)
         # q(s_1 | o, r, a) has its own head: where the episode starts is a wide, multimodal question
@@ -78,7 +80,6 @@ class DelipGuide(nn.Module):
             self.out.bias[K + K * D :] = config.init_log_var
             self.out_start.bias[K : K + K * D] = torch.linspace(-config.init_start_spread, config.init_start_spread, K).repeat_interleave(D)
             self.out_start.bias[K + K * D :] = 2 * math.log(max(config.init_start_spread, 1e-3) / K)
-        self.model_config = model_config or ModelConfig(latent_dim=latent_dim)  # clamp value, mode, bounds
         self.register_buffer("clamp_on", torch.tensor(0.0))
 
     def set_variance_clamp(self, on: bool) -> None:
@@ -87,7 +88,8 @@ class DelipGuide(nn.Module):
     def features(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-step pre-activations that do not depend on ``s_{t-1}``: ``[B, T, H]`` and ``[B, T, H]``."""
         B, T = actions.shape
-        a1 = F.one_hot(actions, N_ACTIONS).to(observations.dtype)
+        A = self.n_actions
+        a1 = F.one_hot(actions, A).to(observations.dtype)
         parts = [observations, a1]
         if self.config.reward_input:
             if rewards is None:
@@ -95,9 +97,9 @@ class DelipGuide(nn.Module):
             parts.insert(1, rewards.unsqueeze(-1))
         summary, _ = self.rnn(torch.cat(parts, dim=-1))  # [B, T, 2 * rnn_hidden]
         # a_{t-1} one-hot with an extra "no previous action" slot at t = 1
-        prev = torch.zeros(B, T, N_ACTIONS + 1, dtype=observations.dtype, device=observations.device)
-        prev[:, 0, N_ACTIONS] = 1.0
-        prev[:, 1:, :N_ACTIONS] = a1[:, :-1]
+        prev = torch.zeros(B, T, A + 1, dtype=observations.dtype, device=observations.device)
+        prev[:, 0, A] = 1.0
+        prev[:, 1:, :A] = a1[:, :-1]
         return self.in_summary(summary), self.in_action(prev)
 
     def _pre_activations(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None) -> torch.Tensor:

@@ -11,7 +11,7 @@ by ``model(...)``, so a planner can load and query a fitted model
 from __future__ import annotations
 
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 import torch
@@ -27,6 +27,10 @@ CLAMP_PARTS = ("prior", "transition", "observation", "reward")
 class ModelConfig:
     """Architecture of the generative model (paper, "Learning Environment Models")."""
 
+    # the task's sizes: observation signals and actions. Training sets them from the dataset (not
+    # command-line options); checkpoints older than these fields are the doors task's
+    obs_dim: int = field(default=OBS_DIM, metadata={"cli": False})
+    n_actions: int = field(default=N_ACTIONS, metadata={"cli": False})
     # 1: the grid-EM start (InitConfig) is a 1-D position, and the diagnostic can then align the
     # model's exact posterior. From a random start D = 2 had done better (docs/findings.md#what-the-random-start-learns)
     latent_dim: int = 1
@@ -74,6 +78,8 @@ class ModelConfig:
             raise ValueError(f"net_input_scale must be > 0, got {self.net_input_scale}")
         if self.hidden_dim < 1 or self.transition_hidden < 1:
             raise ValueError("hidden sizes must be >= 1")
+        if not (self.obs_dim >= 1 and self.n_actions >= 1):
+            raise ValueError(f"obs_dim and n_actions must be >= 1, got {self.obs_dim} and {self.n_actions}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -109,11 +115,11 @@ def _mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
 class LinearTransition(nn.Module):
     """``s' ~ N(A s + b[a], exp(log_var[a]))``: affine in the state and the one-hot action."""
 
-    def __init__(self, latent_dim: int, init_action_offset: float):
+    def __init__(self, latent_dim: int, n_actions: int, init_action_offset: float):
         super().__init__()
         self.A = nn.Parameter(torch.eye(latent_dim))
-        self.offset = nn.Parameter(init_action_offset * torch.randn(N_ACTIONS, latent_dim))
-        self.log_var = nn.Parameter(torch.full((N_ACTIONS, latent_dim), -3.0))
+        self.offset = nn.Parameter(init_action_offset * torch.randn(n_actions, latent_dim))
+        self.log_var = nn.Parameter(torch.full((n_actions, latent_dim), -3.0))
 
     def forward(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``s [n, D]``, ``a [n]`` long -> ``(loc [n, D], log_var [n, D])``."""
@@ -123,9 +129,10 @@ class LinearTransition(nn.Module):
 class GatedTransition(nn.Module):
     """The Deep Markov Model's gated transition, with the one-hot action as an extra input."""
 
-    def __init__(self, latent_dim: int, hidden: int):
+    def __init__(self, latent_dim: int, n_actions: int, hidden: int):
         super().__init__()
-        n_in = latent_dim + N_ACTIONS
+        self.n_actions = n_actions
+        n_in = latent_dim + n_actions
         self.gate = nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, latent_dim))
         self.proposal = nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, latent_dim))
         self.lin = nn.Linear(n_in, latent_dim)
@@ -136,7 +143,7 @@ class GatedTransition(nn.Module):
             self.lin.bias.zero_()
 
     def forward(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.cat([s, F.one_hot(a, N_ACTIONS).to(s.dtype)], dim=-1)
+        x = torch.cat([s, F.one_hot(a, self.n_actions).to(s.dtype)], dim=-1)
         g = torch.sigmoid(self.gate(x))
         prop = self.proposal(x)
         loc = (1 - g) * self.lin(x) + g * prop
@@ -150,18 +157,18 @@ class DelipModel(nn.Module):
         super().__init__()
         self.config = config = config or ModelConfig()
         D = config.latent_dim
-        self.latent_dim = D
+        self.latent_dim, self.obs_dim, self.n_actions = D, config.obs_dim, config.n_actions
         self.prior_loc = nn.Parameter(torch.zeros(D))
         self.prior_log_var = nn.Parameter(torch.full((D,), 2.0 * torch.log(torch.tensor(config.init_prior_std)).item()))
         if not config.learn_prior:
             self.prior_loc.requires_grad_(False)
             self.prior_log_var.requires_grad_(False)
         if config.transition == "linear":
-            self.transition = LinearTransition(D, config.init_action_offset)
+            self.transition = LinearTransition(D, config.n_actions, config.init_action_offset)
         else:
-            self.transition = GatedTransition(D, config.transition_hidden)
-        self.observation = _mlp(D, config.hidden_dim, 2 * OBS_DIM)
-        self.reward = _mlp(D + N_ACTIONS, config.hidden_dim, 2)
+            self.transition = GatedTransition(D, config.n_actions, config.transition_hidden)
+        self.observation = _mlp(D, config.hidden_dim, 2 * config.obs_dim)
+        self.reward = _mlp(D + config.n_actions, config.hidden_dim, 2)
         # per part, 1.0 while the paper's early-training variance clamp is on (tensors: JIT traces them)
         self.register_buffer("clamp_on", torch.zeros(len(CLAMP_PARTS)))
         self.train_reward_only = False  # Rewards-Only: only the reward net is registered with Pyro
@@ -193,19 +200,19 @@ class DelipModel(nn.Module):
         return loc, self.scale_from_log_var(log_var, "transition")
 
     def observation_params(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``s [n, D]`` -> ``(loc [n, 3], scale [n, 3])`` of ``p(o | s)``."""
+        """``s [n, D]`` -> ``(loc [n, K], scale [n, K])`` of ``p(o | s)``, ``K = obs_dim``."""
         out = self.observation(s / self.config.net_input_scale)
-        return out[..., :OBS_DIM], self.scale_from_log_var(out[..., OBS_DIM:], "observation")
+        return out[..., : self.obs_dim], self.scale_from_log_var(out[..., self.obs_dim :], "observation")
 
     def reward_params(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``s [n, D]``, ``a [n]`` long -> ``(loc [n], scale [n])`` of ``p(r | s, a)``."""
-        out = self.reward(torch.cat([s / self.config.net_input_scale, F.one_hot(a, N_ACTIONS).to(s.dtype)], dim=-1))
+        out = self.reward(torch.cat([s / self.config.net_input_scale, F.one_hot(a, self.n_actions).to(s.dtype)], dim=-1))
         return out[..., 0], self.scale_from_log_var(out[..., 1], "reward")
 
     @torch.no_grad()
     def simulate(self, actions: torch.Tensor, with_rewards: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Trajectories drawn from the model for given action sequences ``actions [B, T]`` (long):
-        ``(states [B, T, D], observations [B, T, 3], rewards [B, T] or None)``. Used by the
+        ``(states [B, T, D], observations [B, T, K], rewards [B, T] or None)``. Used by the
         guide's sleep phase, where the true states of simulated episodes are known."""
         B, T = actions.shape
         loc, scale = self.prior_params()
@@ -218,7 +225,7 @@ class DelipModel(nn.Module):
         S = torch.stack(states, dim=1)
         flat = S.reshape(B * T, -1)
         o_loc, o_scale = self.observation_params(flat)
-        obs = (o_loc + o_scale * torch.randn_like(o_loc)).reshape(B, T, OBS_DIM)
+        obs = (o_loc + o_scale * torch.randn_like(o_loc)).reshape(B, T, self.obs_dim)
         rew = None
         if with_rewards:
             r_loc, r_scale = self.reward_params(flat, actions.reshape(-1))
@@ -237,7 +244,7 @@ class DelipModel(nn.Module):
         register: bool = True,
         likelihood_scale: torch.Tensor | float = 1.0,
     ) -> torch.Tensor:
-        """Pyro model over a mini-batch: ``observations [B, T, 3]``, ``actions [B, T]``, ``rewards [B, T]``.
+        """Pyro model over a mini-batch: ``observations [B, T, K]``, ``actions [B, T]``, ``rewards [B, T]``.
 
         ``rewards=None`` switches the reward site off (reward-free pretraining). ``index [B]`` are
         the batch's episode indices among ``n_total`` (the plate subsamples and rescales).
@@ -268,7 +275,7 @@ class DelipModel(nn.Module):
             with poutine.scale(scale=likelihood_scale):
                 pyro.sample(
                     "obs",
-                    dist.Normal(o_loc.reshape(B, T, OBS_DIM), o_scale.reshape(B, T, OBS_DIM)).to_event(2),
+                    dist.Normal(o_loc.reshape(B, T, self.obs_dim), o_scale.reshape(B, T, self.obs_dim)).to_event(2),
                     obs=observations,
                 )
                 if rewards is not None:

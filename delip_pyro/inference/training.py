@@ -12,7 +12,7 @@ import contextlib
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -173,7 +173,7 @@ class Trainer:
         self._check_request(data, pretrained, resume, force)
         resumed = load_checkpoint(self.out, CHECKPOINT_KIND) if resume else None
         pre = load_checkpoint(pretrained, CHECKPOINT_KIND) if resumed is None and config.mode == "rewards-only" else None
-        self._set_configs(resumed, pre, pretrained, model_config, guide_config, init_config, grid_config)
+        self._set_configs(data, resumed, pre, pretrained, model_config, guide_config, init_config, grid_config)
         self._build_networks(pre)
         self._prepare_data(data)
         if config.mode == "rewards-only":
@@ -206,9 +206,10 @@ class Trainer:
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise TrainingError("--device cuda was asked for, but no CUDA device is available")
 
-    def _set_configs(self, resumed: dict | None, pre: dict | None, pretrained, model_config, guide_config, init_config, grid_config) -> None:
+    def _set_configs(self, data: TrajectoryDataset, resumed: dict | None, pre: dict | None, pretrained, model_config, guide_config,
+                     init_config, grid_config) -> None:
         """The model's, guide's and start's settings: a resumed run's own, the pretrained model's
-        (Rewards-Only), or the given ones; and how long the model is held."""
+        (Rewards-Only), or the given ones with the data's sizes; and how long the model is held."""
         if resumed is not None:
             if resumed["seed"] != self.seed:
                 raise TrainingError(f"{self.out}: was trained with seed {resumed['seed']}, not {self.seed}")
@@ -221,11 +222,14 @@ class Trainer:
             guide_config = GuideConfig(**pre["guide_config"])
             self.pretrained_path = str(pretrained)
         else:
-            model_config = model_config or ModelConfig()
+            model_config = replace(model_config or ModelConfig(), obs_dim=data.obs_dim, n_actions=data.n_actions)
             guide_config = guide_config or GuideConfig()
             if self.config.mode == "pretrain" and guide_config.reward_input:
                 guide_config = GuideConfig(**dict(guide_config.to_dict(), reward_input=False))
             self.pretrained_path = None
+        if (model_config.obs_dim, model_config.n_actions) != (data.obs_dim, data.n_actions):
+            raise TrainingError(f"the model is of a task with {model_config.obs_dim} signals and {model_config.n_actions} actions, "
+                                f"the data of one with {data.obs_dim} and {data.n_actions}")
         self.model_config, self.guide_config = model_config, guide_config
         self.init_config, self.grid_config = init_config or InitConfig(), grid_config or GridEMConfig()
         if self.config.mode == "rewards-only":  # the pretrained model is the start

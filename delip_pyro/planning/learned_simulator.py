@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..envs import N_ACTIONS
 from .simulator import (DEFAULT_REWARD_THRESHOLDS, DEFAULT_SIGNAL_THRESHOLD, CompiledSimulator,
                         gaussian_log_pdf, normal_sf, reward_class, signal_reward_keys)
 
@@ -35,7 +36,7 @@ class FittedModel(Protocol):
         """``p(s' | s, a)`` for ``s [n, D]``, ``a [n]`` long: loc ``[n, D]``, scale ``[n, D]``."""
 
     def observation_params(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``p(o | s)``: loc ``[n, 3]``, scale ``[n, 3]``."""
+        """``p(o | s)``: loc ``[n, K]``, scale ``[n, K]``."""
 
     def reward_params(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``p(r | s, a)``: loc ``[n]``, scale ``[n]``."""
@@ -52,7 +53,7 @@ class LearnedSimulatorConfig:
     grid_margin: float = 0.05  # widen the probed latent range by this fraction on each side
     probe_episodes: int = 200  # random-policy model rollouts that find the latent range ...
     probe_steps: int = 100  # ... each this long
-    n_actions: int = 3
+    n_actions: int | None = None  # None: the model's (its n_actions; the doors task's 3 if it has none)
     signal_threshold: float = DEFAULT_SIGNAL_THRESHOLD
     reward_thresholds: tuple[float, ...] = DEFAULT_REWARD_THRESHOLDS
 
@@ -60,7 +61,7 @@ class LearnedSimulatorConfig:
         problems = []
         for name in ("grid_size", "max_cells", "probe_episodes", "probe_steps", "n_actions"):
             v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
+            if not (isinstance(v, int) and v >= 1) and not (name == "n_actions" and v is None):
                 problems.append(f"{name} must be a positive integer, got {v!r}")
         if not (math.isfinite(self.grid_margin) and self.grid_margin >= 0):
             problems.append(f"grid_margin must be >= 0, got {self.grid_margin}")
@@ -79,7 +80,7 @@ class LearnedSimulator:
         self.model = model.eval() if isinstance(model, nn.Module) else model
         self.config = config if config is not None else LearnedSimulatorConfig()
         self.latent_dim = int(model.latent_dim)
-        self.n_actions = self.config.n_actions
+        self.n_actions = int(self.config.n_actions or getattr(model, "n_actions", N_ACTIONS))
         self.seed = seed
         params = list(model.parameters()) if isinstance(model, nn.Module) else []
         self._dtype = params[0].dtype if params else torch.float32
@@ -152,7 +153,7 @@ class LearnedSimulator:
         return states + scale * rng.standard_normal(np.shape(states))
 
     def describe(self) -> dict:
-        d = {"kind": "learned", "latent_dim": self.latent_dim, **asdict(self.config)}
+        d = {"kind": "learned", "latent_dim": self.latent_dim, **asdict(self.config), "n_actions": self.n_actions}
         if self.grid is not None:
             d["grid"] = {k: np.asarray(v).tolist() for k, v in self.grid.items()}
         return d

@@ -17,6 +17,7 @@ from typing import Callable, Literal
 
 import torch
 
+from ...envs import N_ACTIONS
 from .grid_hmm import move_matrices, resolvable_scale, smooth
 
 
@@ -238,18 +239,20 @@ def fit_grid_em(
     episodes_at: Callable[[int], torch.Tensor] | None = None,
     log: Callable[[str], None] | None = None,
     on_iteration: Callable[[int, float, tuple], None] | None = None,
+    n_actions: int = N_ACTIONS,
 ) -> GridFit:
     """Baum-Welch for ``obs [B, T, K]`` (float64), ``act [B, T]``, ``rew [B, T]`` or None, with the
     latent's initial distribution ``log_p0 [G]`` on ``config.grid()``. ``moves`` are the shifts per
     action (with ``learn_moves``, where they start; None: random); ``start_maps`` replace the configured start;
     ``episodes_at(it)`` may choose a mask ``[B]`` of the episodes each iteration fits; ``log`` gets
-    a line per iteration, ``on_iteration(it, log-likelihood per step, moves)`` a call."""
+    a line per iteration, ``on_iteration(it, log-likelihood per step, moves)`` a call. ``n_actions``
+    sizes the random moves when ``moves`` is None."""
     config = config or GridEMConfig()
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(seed)
     dtype = obs.dtype
     grid = config.grid(dtype)
-    G, A = len(grid), 3 if moves is None else len(moves)
+    G, A = len(grid), n_actions if moves is None else len(moves)
     sd = math.exp(0.5 * config.log_var)
     prior_o = obs.reshape(-1, obs.shape[-1]).mean(0)
     prior_r = rew.mean() if rew is not None else None

@@ -34,10 +34,10 @@ def move_matrices(grid: torch.Tensor, moves, scale: float, clip: float | None = 
 
 def model_on_grid(model, grid: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A 1-D state-space model (``prior_params``, ``transition_params``, ``observation_params``,
-    ``reward_params``, as :class:`~delip_pyro.inference.model.DelipModel`) as an HMM on ``grid [G]``:
+    ``reward_params`` and ``n_actions``, as :class:`~delip_pyro.inference.model.DelipModel`) as an HMM on ``grid [G]``:
     ``(log_p0 [G], P [A, G, G], log_e [B, T, G])`` for ``obs [B, T, K]``, ``act [B, T]``, ``rew [B, T]``
     or None, in ``grid``'s dtype; differentiable in the model's parameters."""
-    G, A = len(grid), 3
+    G, A = len(grid), model.n_actions
     loc0, scale0 = model.prior_params()
     g = grid[:, None].to(loc0.dtype)
     log_p0 = torch.log_softmax(torch.distributions.Normal(loc0.to(grid.dtype), scale0.to(grid.dtype)).log_prob(grid), 0)

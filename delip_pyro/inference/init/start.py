@@ -20,7 +20,6 @@ import torch
 from torch.nn import functional as F
 
 from ...diagnostics.regions import on_centres
-from ...envs import N_ACTIONS, OBS_DIM
 from ..model import DelipModel
 from ..objectives import fit_guide
 from .grid_em import GridEMConfig, GridFit, fit_grid_em
@@ -79,7 +78,7 @@ def regress_maps(model: DelipModel, fit: GridFit, config: InitConfig, seed: int 
     grid = fit.grid.float()
     o_map = fit.o_map.float()
     r_map = fit.r_map.float() if fit.r_map is not None else None
-    D = model.latent_dim
+    D, K, A = model.latent_dim, model.obs_dim, model.n_actions
     params = list(model.observation.parameters()) + (list(model.reward.parameters()) if r_map is not None else [])
     opt = torch.optim.Adam(params, lr=config.regress_lr)
     lo, hi = float(grid[0]) - config.regress_margin, float(grid[-1]) + config.regress_margin
@@ -91,10 +90,10 @@ def regress_maps(model: DelipModel, fit: GridFit, config: InitConfig, seed: int 
         s = prior_loc + prior_scale * torch.randn(n, D, generator=gen)
         s[:, 0] = x
         out = model.observation(s / model.config.net_input_scale)
-        loss = F.mse_loss(out[:, :OBS_DIM], _interp(grid, o_map, x)) + 0.01 * F.mse_loss(out[:, OBS_DIM:], torch.full_like(out[:, OBS_DIM:], target_log_var))
+        loss = F.mse_loss(out[:, :K], _interp(grid, o_map, x)) + 0.01 * F.mse_loss(out[:, K:], torch.full_like(out[:, K:], target_log_var))
         if r_map is not None:
-            a = torch.randint(0, N_ACTIONS, (n,), generator=gen)
-            rout = model.reward(torch.cat([s / model.config.net_input_scale, F.one_hot(a, N_ACTIONS).float()], -1))
+            a = torch.randint(0, A, (n,), generator=gen)
+            rout = model.reward(torch.cat([s / model.config.net_input_scale, F.one_hot(a, A).float()], -1))
             target = _interp(grid, r_map, x).gather(1, a[:, None])[:, 0]
             loss = loss + F.mse_loss(rout[:, 0], target) + 0.01 * F.mse_loss(rout[:, 1], torch.full_like(target, target_log_var))
         opt.zero_grad()
@@ -106,8 +105,8 @@ def regress_maps(model: DelipModel, fit: GridFit, config: InitConfig, seed: int 
         o_err = float(((model.observation_params(s)[0] - o_map) ** 2).mean().sqrt())
         r_err = None
         if r_map is not None:
-            a = torch.arange(N_ACTIONS).repeat(len(grid))
-            r_pred = model.reward_params(s.repeat_interleave(N_ACTIONS, 0), a)[0].reshape(len(grid), N_ACTIONS)
+            a = torch.arange(A).repeat(len(grid))
+            r_pred = model.reward_params(s.repeat_interleave(A, 0), a)[0].reshape(len(grid), A)
             r_err = float(((r_pred - r_map) ** 2).mean().sqrt())
     return {"observation_rmse": o_err, "reward_rmse": r_err}
 
@@ -154,7 +153,8 @@ def initialize_from_grid_em(
             bar.set_postfix(log_p=f"{ll:.3f}", moves=" ".join(f"{m:+.2f}" for m in moves))
 
         try:
-            fit = fit_grid_em(obs, act, rew, log_p0, grid_config, seed=seed, log=log, on_iteration=on_iteration)
+            fit = fit_grid_em(obs, act, rew, log_p0, grid_config, seed=seed, log=log, on_iteration=on_iteration,
+                              n_actions=model.n_actions)
         except ValueError as e:
             raise InitializationError(f"grid-em start: {e}") from None
     t1 = time.perf_counter()
