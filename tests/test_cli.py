@@ -96,3 +96,20 @@ def test_each_command_has_its_options_in_its_own_help():
     assert r.returncode == 0 and "--max-steps" in r.stdout and "--model-latent-dim" in r.stdout
     r = subprocess.run([sys.executable, "-m", "delip_pyro", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "drqn-train" in r.stdout and "--max-steps" not in r.stdout
+
+
+def test_every_command_refuses_an_out_it_cannot_write_before_working(tmp_path, capsys):
+    (tmp_path / "file.txt").write_text("x")
+    bad = tmp_path / "file.txt" / "out"
+    missing = str(tmp_path / "missing.npz")  # never read: the output is checked first
+    commands = {
+        "collect": ["--episodes", "5", "--seed", "0"],
+        "train": ["--data", missing, "--seed", "0"],
+        "evaluate-model": ["--model", str(tmp_path / "missing.pt")],
+        "drqn-train": ["--data", missing, "--seed", "0"],
+        "experiment": ["--preset", "tiny"],
+    }
+    for command, args in commands.items():
+        assert main([command, *args, "--out", str(bad)]) == 2, command
+        err = capsys.readouterr().err.strip()
+        assert err == f"delip {command}: error: {bad}: cannot be written: {tmp_path / 'file.txt'} is not a folder", err

@@ -79,3 +79,38 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path, monkeypatch, capsy
     assert _plan("--random", "--episodes", "4", "--seed", "5", "--out", str(out), "--resume") == 0
     assert json.loads(out.read_text())["returns"] == json.loads(ref.read_text())["returns"]
     assert not partial.exists()
+
+
+@pytest.fixture
+def no_episodes(monkeypatch):
+    """Fail the test if any episode is run."""
+    def refuse(*args):
+        raise AssertionError("an episode ran before the output was checked")
+
+    monkeypatch.setattr(evaluation, "run_episode", refuse)
+
+
+@pytest.mark.parametrize("case", ["under_a_file", "a_folder", "exists"])
+def test_an_unusable_out_fails_before_any_episode(tmp_path, capsys, no_episodes, case):
+    (tmp_path / "file.txt").write_text("x")
+    (tmp_path / "exists.json").write_text("{}")
+    out = {"under_a_file": tmp_path / "file.txt" / "sub" / "r.json", "a_folder": tmp_path,
+           "exists": tmp_path / "exists.json"}[case]
+    assert _plan("--oracle", "--episodes", "50", "--out", str(out)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"delip plan: error: {out}: ") and len(err.strip().splitlines()) == 1
+    assert {"under_a_file": "is not a folder", "a_folder": "is a folder", "exists": "already exists"}[case] in err
+
+
+def test_a_folder_that_refuses_writes_fails_before_any_episode(tmp_path, capsys, no_episodes, monkeypatch):
+    import tempfile
+
+    def read_only(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", read_only)  # a read-only folder (root may write anywhere)
+    out = tmp_path / "new" / "r.json"
+    assert _plan("--random", "--episodes", "5", "--out", str(out)) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"delip plan: error: {out}: cannot be written: {tmp_path}: Permission denied"
+    assert not (tmp_path / "new").exists()

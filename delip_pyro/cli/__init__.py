@@ -73,15 +73,15 @@ def main(argv: list[str] | None = None) -> int:
 
 # ---- output paths, checked before any work ------------------------------------------------------
 def check_output(path: str | os.PathLike, force: bool = False, resume: bool | None = None) -> Path:
-    """The output file ``path``, refused before the command spends any time: if it exists (unless
-    ``force``, or ``resume`` for a command that can continue it; None: one that cannot), if it is a
-    folder, or if it cannot be written."""
+    """The output file ``path``, refused before the command spends any time: if it is a folder, if
+    it exists (unless ``force``, or ``resume`` for a command that can continue it; None: one that
+    cannot), or if it cannot be written."""
     path = Path(path)
+    if path.is_dir():
+        raise CommandError(f"{path}: is a folder; give the path of a file")
     if path.exists() and not (force or resume):
         how = "pass --force to replace it" if resume is None else "pass --resume to continue it or --force to replace it"
         raise CommandError(f"{path}: already exists; {how}")
-    if path.is_dir():
-        raise CommandError(f"{path}: is a folder; give the path of a file")
     check_writable_folder(path.parent, path)
     return path
 

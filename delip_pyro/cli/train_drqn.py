@@ -68,18 +68,17 @@ def _check_output(path: Path, resume: bool, force: bool) -> bool:
 def run(args: argparse.Namespace) -> int:
     """Train the stages the options ask for, then report each as one JSON line."""
     _check_options(args)
+    out = Path(args.out)
+    resume_out = _check_output(out, args.resume, args.force)
     torch.set_num_threads(args.threads)
     config = dataclass_from_arguments(DRQNConfig, args)
-    out = Path(args.out)
     data = _load(args.data, args.episodes)
     meta = {"data": str(args.data), "episodes": data.n_episodes}
     if not data.has_rewards:
         if args.pretrain_data or args.pretrained:
             raise DatasetError(f"{args.data}: holds no rewards; the reward stage needs a dataset with rewards")
-        resume = _check_output(out, args.resume, args.force)
-        return _report([train_stage(data, config, args.seed, "pretrain", out, resume, progress=not args.no_progress,
+        return _report([train_stage(data, config, args.seed, "pretrain", out, resume_out, progress=not args.no_progress,
                                     extra_metadata=meta)])
-    resume_out = _check_output(out, args.resume, args.force)
     results, source = _pretraining(args, config, out)
     body = pretrained_body(source, config) if source is not None else None
     results.append(train_stage(data, config, args.seed, "train", out, resume_out, init_body=body,
