@@ -196,12 +196,18 @@ def test_a_fixed_prior_stays_put_and_tempering_is_logged(data, tmp_path):
 def test_the_defaults_bound_a_run_and_say_so():
     # `delip train --data D --seed 0 --out M` alone: a step limit ends it, whatever the epochs
     from delip_pyro.cli import build_parser
-    from delip_pyro.config import dataclass_from_arguments
+    from delip_pyro.cli.train import train_config
 
-    args = build_parser("train").parse_args(["train", "--data", "d.npz", "--seed", "0", "--out", "m.pt"])
-    config = dataclass_from_arguments(TrainConfig, args)
-    assert config == TrainConfig() and config.max_steps == 5000 and config.max_epochs == 10000
-    assert config.stopping_rule().startswith("training stops at 5,000 SVI steps, 10,000 epochs")
+    def config(*limits):
+        return train_config(build_parser("train").parse_args(["train", "--data", "d.npz", "--seed", "0", "--out", "m.pt", *limits]))
+
+    assert config() == TrainConfig() and config().max_steps == 5000 and config().max_epochs == 10000
+    assert config().stopping_rule().startswith("training stops at 5,000 SVI steps, 10,000 epochs")
+    # a limit given replaces the default step limit: --max-epochs 10000 alone is the paper's length
+    assert config("--max-epochs", "10000") == TrainConfig(max_steps=0, max_epochs=10000)
+    assert config("--time-budget-s", "60") == TrainConfig(max_steps=0, time_budget_s=60.0)
+    assert config("--max-steps", "7") == TrainConfig(max_steps=7)
+    assert config("--max-epochs", "3", "--max-steps", "7").max_steps == 7
     assert TrainConfig(max_steps=0, patience=0).stopping_rule().startswith("training stops at 10,000 epochs (override with")
 
 

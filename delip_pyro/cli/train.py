@@ -16,6 +16,9 @@ from ..inference.model import ModelConfig
 from ..inference.training import TrainConfig, Trainer
 from . import CommandError, check_output
 
+# the limits of a run; any of them given on the command line replaces the default step limit
+LIMITS = ("max_epochs", "max_steps", "time_budget_s")
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``delip train``: data, seed, output, and every field of the training, model,
@@ -28,6 +31,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_dataclass_arguments(p, TrainConfig, title="training (SVI)")
+    defaults = TrainConfig()
+    for action in p._actions:
+        if action.dest in LIMITS:
+            action.default = None  # given or not: see train_config
+    _help(p, "max_epochs", f"(default: {defaults.max_epochs})")
+    _help(p, "max_steps", f"(default: {defaults.max_steps} when no limit is given; 0, none, when --max-epochs or --time-budget-s is)")
+    _help(p, "time_budget_s", "(default: 0, none)")
     add_dataclass_arguments(p, ModelConfig, prefix="model", title="generative model")
     add_dataclass_arguments(p, GuideConfig, prefix="guide", title="guide")
     add_dataclass_arguments(p, InitConfig, prefix="init", title="start (random, or from a grid-EM fit)")
@@ -37,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Train (or resume) and print the run's summary as JSON."""
     check_output(args.out, args.force, args.resume)
-    config = dataclass_from_arguments(TrainConfig, args)
+    config = train_config(args)
     data = TrajectoryDataset.load(args.data)
     print(config.stopping_rule(), flush=True)
     try:
@@ -60,3 +70,20 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(e)) from None
     print(json.dumps(summary, indent=2))
     return 0
+
+
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    """The run's TrainConfig. With no limit given, the defaults (a 5,000-step limit among them);
+    with any, only the given ones and the default epochs (``--max-epochs 10000`` alone is the
+    paper's length)."""
+    given = {k: getattr(args, k) for k in LIMITS if getattr(args, k) is not None}
+    defaults = TrainConfig()
+    limits = {k: given.get(k, getattr(defaults, k)) for k in LIMITS}
+    if given:
+        limits["max_steps"] = given.get("max_steps", 0)
+    return dataclass_from_arguments(TrainConfig, argparse.Namespace(**{**vars(args), **limits}))
+
+
+def _help(p: argparse.ArgumentParser, dest: str, text: str) -> None:
+    """Set the help of the option stored in ``dest``."""
+    next(a for a in p._actions if a.dest == dest).help = text

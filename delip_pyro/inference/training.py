@@ -48,7 +48,7 @@ class TrainConfig:
     max_epochs: int = 10000
     # stop at the first epoch end with at least this many SVI steps; 0: none. The default bounds a
     # run: about 12 minutes on 8,000 episodes (the grid-EM start's 3 minutes, then 0.11 s per step,
-    # on one core); the paper's 10,000 epochs need --max-steps 0
+    # on one core). `delip train` drops it when --max-epochs or --time-budget-s is given
     max_steps: int = 5000
     time_budget_s: float = 0.0  # wall-clock budget in seconds (a safety net: it makes results load-dependent); 0: none
     batch_size: int = 100
