@@ -138,6 +138,7 @@ class TrainConfig:
 
 
 def _check_finite_data(obs, act, rew) -> None:
+    """Refuse training data holding NaN or infinite observations or rewards."""
     for name, x in (("observations", obs), ("rewards", rew)):
         if x is not None and not torch.isfinite(x).all():
             idx = torch.nonzero(~torch.isfinite(x))[0].tolist()

@@ -111,6 +111,30 @@ def evaluate_batched(network: DRQNNetwork | None, episodes: int, seed: int, conf
     """
     config = config or DoorsConfig()
     pomdp = DoorsPOMDP(config)
+    x0, returns, counts = _play_batched(network, episodes, seed, pomdp, prev_action_reward)
+    best = pomdp.full_information_return(x0)
+    regrets = best - returns
+
+    def stderr(v: np.ndarray) -> float:
+        return float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else 0.0
+
+    return {
+        "episodes": episodes,
+        "seed": seed,
+        "mean_return": float(returns.mean()),
+        "stderr_return": stderr(returns),
+        "mean_regret": float(regrets.mean()),
+        "stderr_regret": stderr(regrets),
+        "mean_full_information_return": float(best.mean()),
+        "returns": returns,
+        "regrets": regrets,
+        "action_counts": counts,
+    }
+
+
+def _play_batched(network: DRQNNetwork | None, episodes: int, seed: int, pomdp: DoorsPOMDP, prev_action_reward: bool):
+    """Every episode at once, a time step per network call: ``(x0 [n], returns [n], action counts [n, A])``."""
+    config = pomdp.config
     env_seeds, agent_rngs = zip(*(episode_seeds(seed, i) for i in range(episodes)))
     noise = _EpisodeNoise(env_seeds, config.horizon)
     x = pomdp.sample_initial(episodes, noise)
@@ -132,23 +156,7 @@ def evaluate_batched(network: DRQNNetwork | None, episodes: int, seed: int, conf
         returns += discount * r
         discount *= config.gamma
         prev_a, prev_r = a, r
-    regrets = pomdp.full_information_return(x0) - returns
-
-    def stderr(v: np.ndarray) -> float:
-        return float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else 0.0
-
-    return {
-        "episodes": episodes,
-        "seed": seed,
-        "mean_return": float(returns.mean()),
-        "stderr_return": stderr(returns),
-        "mean_regret": float(regrets.mean()),
-        "stderr_regret": stderr(regrets),
-        "mean_full_information_return": float(pomdp.full_information_return(x0).mean()),
-        "returns": returns,
-        "regrets": regrets,
-        "action_counts": counts,
-    }
+    return x0, returns, counts
 
 
 class _EpisodeNoise:
@@ -162,6 +170,7 @@ class _EpisodeNoise:
         self.used = 0
 
     def standard_normal(self, shape) -> np.ndarray:
+        """Each episode's next draws, ``shape`` = ``[episodes, ...]``."""
         shape = tuple(np.atleast_1d(shape))
         k = int(np.prod(shape[1:]))
         out = self.z[:, self.used : self.used + k].reshape(shape)

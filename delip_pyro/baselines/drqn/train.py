@@ -122,12 +122,14 @@ class TrainResult:
 
 
 def _make_sampler(stage: StageData, config: DRQNConfig, seed: int):
+    """The stage's mini-batch sampler: balanced over return bins (train stage, if asked) or uniform."""
     if config.sampler == "balanced" and stage.returns is not None:
         return BalancedBatchSampler(stage.returns, config.batch_size, n_bins=5, seed=seed)
     return _UniformSampler(stage.n, config.batch_size, seed)
 
 
 def _seeded_network(config: DRQNConfig, n_heads: int, seed: int) -> DRQNNetwork:
+    """A fresh network initialised from ``seed``, leaving the global torch RNG as it was."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return network_from_config(config, n_heads)
@@ -156,6 +158,7 @@ def pretrained_body(path: str | os.PathLike, config: DRQNConfig) -> dict:
 
 
 def _check_resumable(state: dict, path: Path, stage: str, config: DRQNConfig, seed: int, fingerprint: str) -> None:
+    """Refuse to resume a checkpoint of another stage, seed, dataset or (non-budget) settings."""
     if state.get("stage") != stage:
         raise TrainingError(f"{path}: holds a {state.get('stage')!r} stage, cannot resume it as {stage!r}")
     if state["seed"] != seed:
