@@ -181,3 +181,128 @@ def extract_subtree(visits, key, sibling, q_visits, q_values, child_head, new_ro
     o_sibling[0] = NO_NODE
     o_key[0] = -1
     return size
+
+
+# --- the generic path: waves of simulations, the simulator called from Python once per depth level ---
+# A wave's simulations descend together; each one that picks an action at a node adds a virtual visit
+# there (``vl_visits[n]``, ``vl_q[n, a]``) until its backup, so the next one of the same wave sees that
+# action as tried and UCB1 spreads them out. The random draws stay in Python (numba's unboxing of a
+# Generator costs more than a whole level of small kernels): ``wave_expand`` counts the untried actions
+# each simulation will meet, Python draws ``rng.integers(counts)``, and ``wave_select`` applies them.
+# With one simulation per wave nothing is ever pending, and the search is the sequential one: the same
+# UCB1 arithmetic and the same random numbers in the same order.
+@nb.njit(cache=True, inline="always")
+def _untried(q_visits, vl_q, node, n_actions):
+    u = 0
+    for a in range(n_actions):
+        if q_visits[node, a] + vl_q[node, a] == 0:
+            u += 1
+    return u
+
+
+@nb.njit(cache=True)
+def wave_untried(q_visits, vl_q, seen, nodes, untried, n_actions):
+    """``untried[i]``: how many untried actions the ``i``-th simulation meets at ``nodes[i]``, the ones that
+    simulations before it at the same node take first counted out (an untried action is always taken)."""
+    for i in range(nodes.shape[0]):
+        n = nodes[i]
+        untried[i] = max(0, _untried(q_visits, vl_q, n, n_actions) - seen[n])
+        seen[n] += 1
+    for i in range(nodes.shape[0]):
+        seen[nodes[i]] = 0
+
+
+@nb.njit(cache=True)
+def wave_select(visits, q_visits, q_values, vl_visits, vl_q, nodes, picks, actions, c, n_actions):
+    """Actions ``actions [m]`` for the simulations at ``nodes [m]``, each adding its virtual visit.
+
+    ``picks[i] >= 0`` takes the ``picks[i]``-th untried action (in action order); ``-1`` takes UCB1's,
+    pending visits counted.
+    """
+    for i in range(nodes.shape[0]):
+        n = nodes[i]
+        best = 0
+        if picks[i] >= 0:
+            pick = picks[i]
+            for a in range(n_actions):
+                if q_visits[n, a] + vl_q[n, a] == 0:
+                    if pick == 0:
+                        best = a
+                        break
+                    pick -= 1
+        else:
+            log_n = math.log(visits[n] + vl_visits[n])
+            best_v = -np.inf
+            for a in range(n_actions):
+                v = q_values[n, a] + c * math.sqrt(log_n / (q_visits[n, a] + vl_q[n, a]))
+                if v > best_v:
+                    best_v = v
+                    best = a
+        vl_visits[n] += 1
+        vl_q[n, best] += 1
+        actions[i] = best
+
+
+@nb.njit(cache=True)
+def wave_expand(key, sibling, q_visits, child_head, vl_q, seen, size, slots, nodes, actions, rewards, keys,
+                depth, max_depth, path_nodes, path_actions, path_rewards, path_len, status, untried, n_actions):
+    """One depth level of a wave after the simulator's step: follow or add the child of every simulation.
+
+    Simulation ``slots[i]`` took ``actions[i]`` at ``nodes[i]`` and got ``rewards[i]`` and ``keys[i]``;
+    the step is recorded at ``depth`` of its path. ``status[i]`` becomes 0 when it goes on down (its
+    node updated in place, ``untried[i]`` set as by :func:`wave_untried`), 1 when it added a node (its
+    rollout comes next) and 2 when it reached ``max_depth`` inside the tree. Returns the tree size and
+    the number going on.
+    """
+    going = 0
+    for i in range(slots.shape[0]):
+        s = slots[i]
+        n = nodes[i]
+        a = actions[i]
+        path_nodes[s, depth] = n
+        path_actions[s, depth] = a
+        path_rewards[s, depth] = rewards[i]
+        path_len[s] = depth + 1
+        child = find_child(child_head, sibling, key, n, a, keys[i])
+        if child == NO_NODE:
+            child = size
+            size += 1
+            key[child] = keys[i]
+            sibling[child] = child_head[n, a]
+            child_head[n, a] = child
+            status[i] = 1
+        elif depth + 1 >= max_depth:
+            status[i] = 2
+        else:
+            status[i] = 0
+            nodes[i] = child
+            untried[i] = max(0, _untried(q_visits, vl_q, child, n_actions) - seen[child])
+            seen[child] += 1
+            going += 1
+    for i in range(slots.shape[0]):
+        if status[i] == 0:
+            seen[nodes[i]] = 0
+    return size, going
+
+
+@nb.njit(cache=True)
+def wave_backup(visits, q_visits, q_values, vl_visits, vl_q, path_nodes, path_actions, path_rewards, path_len,
+                tails, m, discount):
+    """Back the discounted returns of a wave's ``m`` simulations up their paths, in order, and take their
+    virtual visits back; returns the deepest path."""
+    deepest = 0
+    for s in range(m):
+        ret = tails[s]
+        depth = path_len[s]
+        for t in range(depth - 1, -1, -1):
+            ret = path_rewards[s, t] + discount * ret
+            n = path_nodes[s, t]
+            a = path_actions[s, t]
+            visits[n] += 1
+            q_visits[n, a] += 1
+            q_values[n, a] += (ret - q_values[n, a]) / q_visits[n, a]
+            vl_visits[n] -= 1
+            vl_q[n, a] -= 1
+        if depth > deepest:
+            deepest = depth
+    return deepest

@@ -3,20 +3,21 @@
 The tree holds histories: action statistics per node, children keyed by the simulator's
 ``observation_key`` of (observation, reward). Root states are drawn from a particle belief; after
 the real step the subtree under (action, key) is kept. A simulator that offers a compiled step gets
-the numba search in :mod:`._kernels`; any other simulator (a discrete Tiger, say) gets the same
-algorithm in plain Python, one simulator call per simulated step.
+the numba search in :mod:`._kernels`. Any other simulator (a discrete Tiger, say) gets the generic
+path: the same tree and kernels, with simulations run in waves of ``batch_size`` that call the
+simulator's batched ``step`` once per depth level of the wave.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
 
-from .simulator import compiled_of
+from .simulator import SimulatorError, compiled_of
 from . import _kernels as K
 
 
@@ -30,6 +31,9 @@ class POMCPConfig:
     discount: float = 0.95  # gamma inside the search
     reuse_tree: bool = True  # keep the subtree under the real (action, key) after a step
     backend: Literal["auto", "compiled", "python"] = "auto"
+    # generic path only: simulations per wave, each depth level of a wave one batched step call
+    # (1: one at a time, the sequential search; docs/findings.md#planning-speed for the choice)
+    batch_size: int = 64
 
     def __post_init__(self) -> None:
         problems = []
@@ -43,6 +47,8 @@ class POMCPConfig:
             problems.append(f"discount must be in (0, 1], got {self.discount}")
         if self.backend not in ("auto", "compiled", "python"):
             problems.append(f"backend must be auto, compiled or python, got {self.backend!r}")
+        if not (isinstance(self.batch_size, int) and self.batch_size >= 1):
+            problems.append(f"batch_size must be a positive integer, got {self.batch_size!r}")
         if problems:
             raise ValueError("invalid POMCPConfig: " + "; ".join(problems))
 
@@ -87,25 +93,21 @@ class POMCP:
             raise ValueError(f"backend 'compiled' needs a simulator with compiled(); {type(simulator).__name__} has none")
         self._compiled = compiled
         self.backend = "compiled" if compiled is not None else "python"
+        self._keys = _TreeKeys(simulator)
         self.reset()
 
     # --- tree lifetime ---------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the tree (start of an episode)."""
-        if self._compiled is not None:
-            self._tree = K.new_tree(self.config.simulations + 1, self.n_actions)
-        else:
-            self._root = _PyNode(self.n_actions)
+        self._tree = K.new_tree(self.config.simulations + 1, self.n_actions)
 
     @property
     def tree_size(self) -> int:
-        return self._tree["size"] if self._compiled is not None else self._root.count()
+        return self._tree["size"]
 
     def root_statistics(self) -> tuple[np.ndarray, np.ndarray]:
         """Visits ``[A]`` and values ``[A]`` of the root's actions."""
-        if self._compiled is not None:
-            return self._tree["q_visits"][0].copy(), self._tree["q_values"][0].copy()
-        return self._root.q_visits.copy(), self._root.q_values.copy()
+        return self._tree["q_visits"][0].copy(), self._tree["q_values"][0].copy()
 
     def advance(self, action: int, key) -> bool:
         """After the real ``action`` and perceived ``key``: keep that subtree as the new root.
@@ -115,12 +117,9 @@ class POMCP:
         if not self.config.reuse_tree:
             self.reset()
             return False
-        if self._compiled is None:
-            child = self._root.children.get((int(action), key))
-            self._root = child if child is not None else _PyNode(self.n_actions)
-            return child is not None
+        k = int(key) if self._compiled is not None else self._keys.lookup(key)
         t = self._tree
-        child = K.find_child(t["child_head"], t["sibling"], t["key"], 0, int(action), int(key))
+        child = K.NO_NODE if k is None else K.find_child(t["child_head"], t["sibling"], t["key"], 0, int(action), k)
         if child == K.NO_NODE:
             self.reset()
             return False
@@ -147,10 +146,13 @@ class POMCP:
         cfg = self.config
         t0 = time.perf_counter()
         reused = int(self.root_statistics()[0].sum())
+        need = self._tree["size"] + cfg.simulations + 1  # a simulation adds at most one node
+        if need > self._tree["visits"].shape[0]:
+            self._tree = K.grow_tree(self._tree, max(need, 2 * self._tree["visits"].shape[0]))
         if self._compiled is not None:
             depth = self._search_compiled(particles, w, rng)
         else:
-            depth = self._search_python(particles, w, rng)
+            depth = self._search_waves(particles, w, rng)
         visits, values = self.root_statistics()
         action = _best_action(visits, values, float(rng.random()))
         return SearchResult(action=action, visits=visits, values=values, tree_size=self.tree_size,
@@ -158,78 +160,165 @@ class POMCP:
                             max_tree_depth=int(depth), reused_visits=reused, backend=self.backend)
 
     def _search_compiled(self, particles, w, rng) -> int:
-        cfg, comp = self.config, self._compiled
+        cfg, comp, t = self.config, self._compiled, self._tree
         states = np.ascontiguousarray(np.asarray(particles, dtype=np.float64).reshape(len(particles), comp.state_dim))
-        need = self._tree["size"] + cfg.simulations + 1
-        if need > self._tree["visits"].shape[0]:
-            self._tree = K.grow_tree(self._tree, max(need, 2 * self._tree["visits"].shape[0]))
-        t = self._tree
         size, depth = K.search(comp.step, comp.params, states, np.cumsum(w), t["visits"], t["key"], t["sibling"],
                                t["q_visits"], t["q_values"], t["child_head"], t["size"], cfg.simulations,
                                cfg.max_depth, float(cfg.c), float(cfg.discount), self.n_actions, rng)
         t["size"] = int(size)
         return depth
 
-    def _search_python(self, particles, w, rng) -> int:
-        cfg = self.config
+    def _search_waves(self, particles, w, rng) -> int:
+        """The generic path: ``batch_size`` simulations at a time, one batched ``step`` per depth level.
+
+        The tree work (UCB1 with virtual visits, following or adding children, backups) runs in the
+        kernels of :mod:`._kernels`; Python calls the simulator and draws the random numbers.
+        """
+        cfg, t = self.config, self._tree
+        particles = np.asarray(particles)
         idx = rng.choice(len(particles), size=cfg.simulations, p=w / w.sum())
+        B, D, A = min(cfg.batch_size, cfg.simulations), cfg.max_depth, self.n_actions
+        cap = t["visits"].shape[0]
+        vl_visits, seen = np.zeros(cap, dtype=np.int64), np.zeros(cap, dtype=np.int64)
+        vl_q = np.zeros((cap, A), dtype=np.int64)
+        path_nodes, path_actions = np.empty((B, D), dtype=np.int64), np.empty((B, D), dtype=np.int64)
+        path_rewards, path_len, tails = np.empty((B, D)), np.zeros(B, dtype=np.int64), np.zeros(B)
+        status, untried = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
+        c, discount = float(cfg.c), float(cfg.discount)
         deepest = 0
-        for i in idx:
-            deepest = max(deepest, self._simulate(particles[i:i + 1], rng))
+        for start in range(0, cfg.simulations, B):
+            m = min(B, cfg.simulations - start)
+            states, slots = particles[idx[start:start + m]], np.arange(m)
+            nodes, actions = np.zeros(m, dtype=np.int64), np.empty(m, dtype=np.int64)
+            K.wave_untried(t["q_visits"], vl_q, seen, nodes, untried[:m], A)
+            self._select(vl_visits, vl_q, nodes, untried[:m], actions, c, rng)
+            leaves = []  # (slots, states, steps left) of the simulations that added a node, by depth
+            for depth in range(D):  # the tree: one step for every simulation still in it
+                k = len(slots)
+                nxt, obs, r = self._step(states, actions, rng, True)
+                keys = self._keys(obs, r, k)
+                size, going = K.wave_expand(t["key"], t["sibling"], t["q_visits"], t["child_head"], vl_q, seen,
+                                            t["size"], slots, nodes, actions, r, keys, depth, D, path_nodes,
+                                            path_actions, path_rewards, path_len, status[:k], untried[:k], A)
+                t["size"] = int(size)
+                if going < k:
+                    st = status[:k]
+                    new = st == 1
+                    if depth + 1 < D and new.any():
+                        leaves.append((slots[new], nxt[new], D - depth - 1))
+                    on = st == 0
+                    slots, nodes, nxt, counts = slots[on], nodes[on], nxt[on], untried[:k][on]
+                else:
+                    counts = untried[:k]
+                if going == 0:
+                    break
+                states, actions = nxt, np.empty(going, dtype=np.int64)
+                self._select(vl_visits, vl_q, nodes, counts, actions, c, rng)
+            tails[:m] = 0.0
+            if leaves:
+                tails[np.concatenate([s for s, _, _ in leaves])] = self._rollouts(leaves, rng)
+            deepest = max(deepest, K.wave_backup(t["visits"], t["q_visits"], t["q_values"], vl_visits, vl_q,
+                                                 path_nodes, path_actions, path_rewards, path_len, tails, m,
+                                                 discount))
         return deepest
 
-    def _simulate(self, state, rng) -> int:
-        """One simulation from ``state [1, ...]``; returns the tree depth it reached."""
-        cfg, sim, A = self.config, self.simulator, self.n_actions
-        node, depth, tail = self._root, 0, 0.0
-        path = []
-        while depth < cfg.max_depth:
-            a = node.ucb(cfg.c, rng)
-            act = np.array([a])
-            state, obs, r = sim.step(state, act, rng, observe=True)
-            r = float(r[0])
-            key = sim.observation_key(obs, np.array([r]))[0]
-            key = key.item() if isinstance(key, np.generic) else key
-            path.append((node, a, r))
-            depth += 1
-            child = node.children.get((a, key))
-            if child is None:
-                node.children[(a, key)] = _PyNode(A)
-                g = 1.0
-                for _ in range(depth, cfg.max_depth):
-                    state, _o, rr = sim.step(state, rng.integers(A, size=1), rng, observe=False)
-                    tail += g * float(rr[0])
-                    g *= cfg.discount
-                break
-            node = child
-        ret = tail
-        for node, a, r in reversed(path):
-            ret = r + cfg.discount * ret
-            node.visits += 1
-            node.q_visits[a] += 1
-            node.q_values[a] += (ret - node.q_values[a]) / node.q_visits[a]
-        return depth
+    def _select(self, vl_visits, vl_q, nodes, untried, actions, c, rng) -> None:
+        """UCB1 actions for a wave's simulations at ``nodes``: a uniform draw among the untried where any."""
+        need = untried > 0
+        if need.all():
+            picks = rng.integers(untried)
+        else:
+            picks = np.full(len(nodes), -1, dtype=np.int64)
+            if need.any():
+                picks[need] = rng.integers(untried[need])
+        t = self._tree
+        K.wave_select(t["visits"], t["q_visits"], t["q_values"], vl_visits, vl_q, nodes, picks, actions, c,
+                      self.n_actions)
+
+    def _rollouts(self, leaves, rng) -> np.ndarray:
+        """Discounted returns of uniform random rollouts from the new nodes, one batched step per level.
+
+        ``leaves`` comes in order of depth, so by steps left, longest first: the rollouts still going
+        at each level are a prefix of the batch.
+        """
+        A, discount = self.n_actions, float(self.config.discount)
+        states = np.concatenate([s for _, s, _ in leaves])
+        groups = [(len(s), left) for s, _, left in leaves]
+        k = len(states)
+        returns, g, j = np.zeros(k), 1.0, 0
+        while k > 0:
+            nxt, _obs, r = self._step(states, rng.integers(A, size=k), rng, False)
+            returns[:k] += g * r
+            g *= discount
+            j += 1
+            while groups and groups[-1][1] <= j:
+                k -= groups.pop()[0]
+            states = nxt[:k]
+        return returns
+
+    def _step(self, states, actions, rng, observe: bool):
+        """The simulator's batched step, its output checked: ``(next states, observations, rewards float64)``."""
+        n = len(states)
+        out = self.simulator.step(states, actions, rng, observe=observe)
+        name = f"{type(self.simulator).__name__}.step"
+        if not (isinstance(out, tuple) and len(out) == 3):
+            raise SimulatorError(f"{name} must return (next_states, observations, rewards); got {type(out).__name__}"
+                                 + (f" of length {len(out)}" if isinstance(out, (tuple, list)) else ""))
+        nxt, obs, r = out
+        nxt = np.asarray(nxt)
+        want = np.shape(states)
+        if nxt.shape != want:
+            raise SimulatorError(f"{name} returned next states of shape {nxt.shape} for states of shape {want}; "
+                                 "it must keep the shape, one row per state")
+        if observe:
+            if obs is None or np.ndim(obs) == 0 or len(obs) != n:
+                got = "None" if obs is None else f"shape {np.shape(obs)}"
+                raise SimulatorError(f"{name} returned observations of {got} for {n} states (observe=True); "
+                                     "it must return one per state")
+        r = np.asarray(r, dtype=np.float64)
+        if r.shape != (n,):
+            raise SimulatorError(f"{name} returned rewards of shape {r.shape} for {n} states; expected ({n},)")
+        if not math.isfinite(r.sum()) and not np.isfinite(r).all():
+            bad = int(np.flatnonzero(~np.isfinite(r))[0])
+            raise SimulatorError(f"{name} returned a non-finite reward ({r[bad]}) for action {int(actions[bad])} "
+                                 f"(state {bad} of {n})")
+        return nxt, obs, r
 
 
-@dataclass
-class _PyNode:
-    """A history node of the Python search: action statistics and children keyed by (action, key)."""
+class _TreeKeys:
+    """The generic path's tree keys from ``observation_key``: integers as they are; other keys (floats,
+    strings, objects) numbered in order of first sight. The first batch decides which."""
 
-    n_actions: int
-    visits: int = 0
-    q_visits: np.ndarray = field(init=False)
-    q_values: np.ndarray = field(init=False)
-    children: dict = field(default_factory=dict)
+    def __init__(self, simulator):
+        self.simulator = simulator
+        self.name = f"{type(simulator).__name__}.observation_key"
+        self.ids: dict | None = None  # None: integer keys, used directly
+        self.decided = False
 
-    def __post_init__(self) -> None:
-        self.q_visits = np.zeros(self.n_actions, dtype=np.int64)
-        self.q_values = np.zeros(self.n_actions)
+    def __call__(self, observations, rewards, n: int) -> np.ndarray:
+        """int64 tree keys ``[n]`` of a batch of simulated observations and rewards."""
+        keys = np.asarray(self.simulator.observation_key(observations, rewards))
+        if keys.shape != (n,):
+            raise SimulatorError(f"{self.name} returned keys of shape {keys.shape} for {n} observations; "
+                                 f"expected ({n},), one hashable key each")
+        integer = keys.dtype.kind in "biu"
+        if not self.decided:
+            self.decided = True
+            self.ids = None if integer else {}
+        if self.ids is None:
+            if integer:
+                return keys.astype(np.int64, copy=False)
+            if keys.dtype.kind == "f" and np.all(keys == np.round(keys)):
+                return keys.astype(np.int64)
+            raise SimulatorError(f"{self.name} returned {keys.dtype} keys after integer ones; "
+                                 "a simulator's keys must be of one kind")
+        ids = self.ids
+        return np.fromiter((ids.setdefault(k, len(ids)) for k in keys.tolist()), dtype=np.int64, count=n)
 
-    def ucb(self, c: float, rng: np.random.Generator) -> int:
-        untried = np.flatnonzero(self.q_visits == 0)
-        if len(untried):
-            return int(untried[rng.integers(len(untried))])
-        return int(np.argmax(self.q_values + c * np.sqrt(math.log(self.visits) / self.q_visits)))
-
-    def count(self) -> int:
-        return 1 + sum(ch.count() for ch in self.children.values())
+    def lookup(self, key):
+        """The tree key of one real ``key``, or ``None`` for one that no search has seen."""
+        if isinstance(key, np.generic):
+            key = key.item()
+        if self.ids is None:
+            return int(key)
+        return self.ids.get(key)

@@ -3,8 +3,9 @@
 A simulator is batched: ``states`` is any array whose first axis indexes ``n`` states (``[n]``
 positions for the doors task, ``[n, D]`` latents for a learned model, ``[n]`` ints for a discrete
 problem). Nothing here knows about Pyro or torch. A simulator may also offer a numba-compiled
-scalar step (:class:`CompiledSimulator`); POMCP then runs its whole search compiled, and falls
-back to a generic Python search otherwise, with the same results up to random numbers.
+scalar step (:class:`CompiledSimulator`); POMCP then runs its whole search compiled. Otherwise it
+runs the generic path, the same algorithm with simulations in waves, one batched ``step`` call
+per depth level of a wave; its results match up to random numbers.
 """
 
 from __future__ import annotations
@@ -22,6 +23,10 @@ DEFAULT_SIGNAL_THRESHOLD = 0.5
 DEFAULT_REWARD_THRESHOLDS = (-0.5, 0.5)
 
 
+class SimulatorError(ValueError):
+    """A simulator's output that planning cannot use; the message names the simulator and the method."""
+
+
 @runtime_checkable
 class Simulator(Protocol):
     """What POMCP and the particle filter need from a POMDP (true or learned), batched over states."""
@@ -35,9 +40,10 @@ class Simulator(Protocol):
         """Sample next states for ``actions [n]`` (the filter's proposal), ``[n, ...]``."""
 
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator, observe: bool = True):
-        """``(next_states [n, ...], observations [n, ...] or None, rewards [n])``.
+        """``(next_states [n, ...], observations [n, ...] or None, rewards [n])``, the rewards finite.
 
         ``observe=False`` lets a simulator skip the observations (rollouts do not look at them).
+        The next states keep the shape of ``states``; POMCP's generic path checks all of this.
         """
 
     def log_likelihood(self, states, actions, next_states, observation, reward) -> np.ndarray:
@@ -47,7 +53,10 @@ class Simulator(Protocol):
         """``log p(o_1 | s_1)`` of the first observation of an episode (emitted before any action), ``[n]``."""
 
     def observation_key(self, observations, rewards: np.ndarray) -> np.ndarray:
-        """Discretise what the agent perceives after a step, observation AND reward, into tree keys ``[n]``."""
+        """Discretise what the agent perceives after a step, observation AND reward, into tree keys ``[n]``.
+
+        Integers are best (the tree stores them as they are); other hashable keys are numbered.
+        """
 
 
 class CompiledSimulator(NamedTuple):
