@@ -9,41 +9,10 @@ import pytest
 
 from delip_pyro.planning import POMCP, POMCPConfig
 from delip_pyro.planning import _kernels as K
+from delip_pyro.planning.examples.tiger import Tiger
 from delip_pyro.planning.simulator import OracleSimulator, SimulatorError
 
 LEFT, RIGHT, OPEN = 0, 1, 2
-
-
-class Tiger:
-    """The classic Tiger POMDP written against the simulator protocol (any problem plans through it).
-
-    States 0/1 (tiger behind the left/right door); actions 0 listen, 1 open left, 2 open right.
-    """
-
-    n_actions = 3
-
-    def reward(self, s, a):
-        return np.where(a == 0, -1.0, np.where(a == s + 1, -100.0, 10.0))
-
-    def sample_initial(self, n, rng):
-        return rng.integers(2, size=n)
-
-    def transition(self, s, a, rng):
-        return np.where(a == 0, s, rng.integers(2, size=len(s)))  # opening a door resets the tiger
-
-    def step(self, s, a, rng, observe=True):
-        s2 = self.transition(s, a, rng)
-        return s2, np.where(rng.random(len(s)) < 0.85, s2, 1 - s2), self.reward(s, a)
-
-    def log_likelihood(self, s, a, s2, o, r):
-        with np.errstate(divide="ignore"):
-            return np.log(np.where(a == 0, np.where(o == s2, 0.85, 0.15), 0.5) * (self.reward(s, a) == r))
-
-    def initial_log_likelihood(self, s, o):
-        return np.zeros(len(s))
-
-    def observation_key(self, o, r):
-        return np.asarray(o) * 1000 + np.asarray(r).astype(int)
 
 
 def _search(sim, particles, sims=300, seed=0, **kw):
