@@ -1,16 +1,22 @@
 """Grid EM (free per-cell maps on a 1-D grid) and the wall-anchored start it needs."""
 
+import argparse
+import warnings
+
 import numpy as np
 import pytest
 import torch
 
+from delip_pyro.config import add_dataclass_arguments, dataclass_from_arguments
 from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.diagnostics.regions import on_centres
 from delip_pyro.envs import DoorsPOMDP
 from delip_pyro.inference.init.grid_em import (
     GridEMConfig,
     GridEMError,
+    LandmarkWarning,
     emission_log_density,
+    find_landmarks,
     fit_grid_em,
     wall_anchored_maps,
 )
@@ -63,6 +69,12 @@ def test_config_rejects_bad_settings_by_name():
         GridEMConfig(points=1)
     with pytest.raises(GridEMError, match="landmarks must name two different"):
         GridEMConfig(landmarks=(0, 0))
+    with pytest.raises(GridEMError, match="landmarks must name two different"):
+        GridEMConfig(landmarks=(-1, 1))
+    with pytest.raises(GridEMError, match=r"landmark_persistence must be in \(0, 1\]"):
+        GridEMConfig(landmark_persistence=0.0)
+    with pytest.raises(GridEMError, match="landmark_min_steps must be >= 1"):
+        GridEMConfig(landmark_min_steps=0)
     with pytest.raises(GridEMError, match="start must be"):
         GridEMConfig(start="middle")
     with pytest.raises(GridEMError, match=r"walls_at \(41\) is past the last iteration \(iters 2\)"):
@@ -95,9 +107,11 @@ def test_wall_anchored_maps_follow_mirrored_moves(walls_data):
 def test_wall_anchored_maps_need_episodes_that_see_the_walls():
     data = collect_random(3, seed=0, n_steps=10)
     obs, act, rew = _tensors(data)
-    config = GridEMConfig()
+    config = GridEMConfig(landmarks=(0, 1))
     with pytest.raises(GridEMError, match=r"too few steps are placed from both landmarks \(channels \[0, 1\]"):
         wall_anchored_maps(obs, act, rew, (-1.0, 1.0, 0.0), config.grid(), obs.reshape(-1, 3).mean(0), rew.mean(), config)
+    with pytest.raises(GridEMError, match="no landmarks found in the data: no signal is above 0.5 on at least 20 steps.*--grid-landmarks"):
+        wall_anchored_maps(obs, act, rew, (-1.0, 1.0, 0.0), config.grid(), obs.reshape(-1, 3).mean(0), rew.mean(), GridEMConfig())
 
 
 def test_em_never_lowers_the_likelihood_and_stays_at_the_truth():
@@ -121,3 +135,114 @@ def test_em_runs_without_rewards(walls_data):
     config = GridEMConfig(iters=2, walls_at=2, freeze_moves=0, learn_moves=False)
     fit = fit_grid_em(obs, act, None, _log_p0(config.grid()), config, moves=(-1.0, 1.0, 0.0))
     assert fit.r_map is None and fit.o_map.shape == (81, 3) and fit.landmark_distance is not None
+
+
+# ---- finding the landmarks --------------------------------------------------------------------
+
+def _noise_walls(obs, seed=0):
+    """``obs`` with the two wall signals replaced by uniform noise on [0, 1] (on about half the time)."""
+    out = obs.clone()
+    out[..., :2] = torch.rand(out[..., :2].shape, generator=torch.Generator().manual_seed(seed), dtype=out.dtype)
+    return out
+
+
+def test_find_landmarks_finds_the_walls_on_doors_data(walls_data):
+    obs, act, _ = _tensors(walls_data)
+    found, report = find_landmarks(obs, act)
+    assert found == (0, 1)
+    assert report["landmarks"] == [0, 1] and report["reason"] is None
+    assert report["no_move_actions"] == [2] and report["pushing_action"] == {"0": 0, "1": 1}  # left wall: left; right wall: right
+    p = np.array(report["persistence"])  # [channel, action]: left, right, open
+    assert (p[0, [0, 2]] > 0.99).all() and (p[1, [1, 2]] > 0.99).all() and p[2, 2] > 0.99
+    assert p[0, 1] < 0.4 and p[1, 0] < 0.4 and (p[2, :2] < 0.6).all()  # the move away, and a door under either move
+    assert min(report["on_steps"]) >= GridEMConfig().landmark_min_steps
+
+
+@pytest.mark.parametrize("perm, want", [([2, 0, 1], (1, 2)), ([1, 0, 2], (1, 0)), ([1, 2, 0], (2, 0))])
+def test_find_landmarks_follows_the_signals_wherever_they_are(walls_data, perm, want):
+    # ordered by pushing action: the wall that "left" (action 0) pushes against comes first
+    obs, act, _ = _tensors(walls_data)
+    assert find_landmarks(obs[..., perm], act)[0] == want
+
+
+def test_find_landmarks_says_why_none_qualify(walls_data):
+    obs, act, _ = _tensors(walls_data)
+    found, report = find_landmarks(_noise_walls(obs), act)
+    assert found is None and report["landmarks"] is None
+    assert "no signal stays on under exactly one action" in report["reason"]
+    found, report = find_landmarks(obs[..., [2]], act, n_actions=3)  # the door signal alone
+    assert found is None and "no signal stays on under exactly one action" in report["reason"]
+    found, report = find_landmarks(obs[..., [0, 2]], act)  # one wall: one end only
+    assert found is None and "only one end of the world has a landmark: channels [0]" in report["reason"]
+    quiet = obs.clone()
+    quiet[..., :2] = 0.0
+    found, report = find_landmarks(quiet, act)
+    assert found is None and report["persistence"][0] == [None, None, None]
+
+
+def test_the_fit_finds_its_landmarks_and_says_which(walls_data):
+    obs, act, rew = _tensors(walls_data)
+    config = GridEMConfig(iters=1, walls_at=1, learn_moves=False, smooth_start=0.0)  # landmarks found
+    lines = []
+    fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), config, moves=(-1.0, 1.0, 0.0), log=lines.append)
+    assert fit.landmarks == (0, 1) and fit.landmark_search["source"] == "found"
+    assert fit.landmark_search["persistence"][0][0] == 1.0
+    assert any("landmarks [0, 1] found in the data" in line for line in lines)
+    # anchored on them, the maps hold the task's world
+    assert 26 <= fit.landmark_distance <= 31
+    centres = on_centres(fit.grid.numpy(), fit.o_map[:, 2].numpy())
+    assert np.allclose(sorted(centres), sorted(walls_data.env_config.doors), atol=1.5)
+
+
+def test_without_landmarks_the_fit_falls_back_to_the_flat_start(walls_data):
+    obs, act, rew = _tensors(walls_data.subset(slice(0, 100)))
+    obs = _noise_walls(obs)
+    config = GridEMConfig(iters=2, walls_at=2)
+    lines = []
+    with pytest.warns(LandmarkWarning, match=r"no landmarks found in the data \(no signal stays on.*not anchored.*--grid-landmarks"):
+        fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), config, log=lines.append)
+    assert fit.landmarks is None and fit.landmark_distance is None and len(fit.history) == 2
+    assert fit.landmark_search["source"] == "none found" and fit.landmark_search["reason"]
+    assert any("no landmarks found" in line for line in lines) and not any("rebuilt" in line for line in lines)
+    with pytest.warns(LandmarkWarning):  # an anchored start falls back too
+        fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), GridEMConfig(iters=1, walls_at=0, start="walls"))
+    assert fit.landmarks is None
+
+
+def test_named_landmarks_override_the_search(walls_data):
+    obs, act, rew = _tensors(walls_data.subset(slice(0, 150)))
+    twin = obs[..., [0, 1, 2, 0]]  # channel 3 repeats the left wall; the search would pick channel 0
+    assert find_landmarks(twin, act)[0] == (0, 1)
+    config = GridEMConfig(iters=1, walls_at=1, learn_moves=False, landmarks=(3, 1))
+    fit = fit_grid_em(twin, act, rew, _log_p0(config.grid()), config, moves=(-1.0, 1.0, 0.0))
+    assert fit.landmarks == (3, 1) and fit.landmark_search["source"] == "given" and fit.landmark_search["landmarks"] == [3, 1]
+    with pytest.raises(GridEMError, match=r"landmarks \[0, 5\] name a signal the data do not have \(they have 3"):
+        fit_grid_em(obs, act, rew, _log_p0(config.grid()), GridEMConfig(iters=1, walls_at=1, landmarks=(0, 5)))
+    fit = fit_grid_em(_noise_walls(obs[:20]), act[:20], rew[:20], _log_p0(config.grid()), GridEMConfig(iters=1, walls_at=0))
+    assert fit.landmarks is None and fit.landmark_search is None  # not anchored: no search, no warning
+
+
+def test_the_landmarks_option_is_optional_on_the_command_line():
+    p = argparse.ArgumentParser()
+    add_dataclass_arguments(p, GridEMConfig, prefix="grid")
+    assert dataclass_from_arguments(GridEMConfig, p.parse_args([]), prefix="grid").landmarks is None
+    named = dataclass_from_arguments(GridEMConfig, p.parse_args(["--grid-landmarks", "2", "0"]), prefix="grid")
+    assert named.landmarks == (2, 0)
+    assert GridEMConfig(**GridEMConfig().to_dict()) == GridEMConfig() and named.to_dict()["landmarks"] == [2, 0]
+
+
+@pytest.mark.slow
+def test_the_default_fit_finds_the_task_world():
+    # GridEMConfig's defaults, landmarks found: all 4 doors and the goal reward (3-5 minutes)
+    data = collect_random(2000, seed=0)
+    obs, act, rew = _tensors(data)
+    config = GridEMConfig()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LandmarkWarning)
+        fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), config, seed=0)
+    assert fit.landmarks == (0, 1) and fit.landmark_search["source"] == "found"
+    centres = sorted(on_centres(fit.grid.numpy(), fit.o_map[:, 2].numpy()))
+    assert len(centres) == 4
+    mirrored = float(fit.grid[fit.o_map[:, 0].argmax()]) > 0  # the moves may come out mirrored (left = +)
+    goal = (centres[::-1] if mirrored else centres)[data.env_config.goal_door]
+    assert float(fit.r_map[:, 2][(fit.grid - goal).abs().argmin()]) > 0.5

@@ -10,7 +10,7 @@ from delip_pyro.data import collect_random
 from delip_pyro.envs import DoorsPOMDP
 from delip_pyro.errors import TrainingError
 from delip_pyro.inference.guide import GuideConfig
-from delip_pyro.inference.init.grid_em import GridEMConfig, GridFit
+from delip_pyro.inference.init.grid_em import GridEMConfig, GridFit, LandmarkWarning
 from delip_pyro.inference.init.start import InitConfig, InitializationError, regress_maps, set_transition
 from delip_pyro.inference.model import DelipModel, ModelConfig
 from delip_pyro.inference.training import TrainConfig, Trainer
@@ -70,7 +70,7 @@ def data():
 def _trainer(data, path, **kw):
     cfg = TrainConfig(batch_size=50, checkpoint_every=1, eval_episodes=20, patience=0, max_epochs=kw.pop("max_epochs", 1), **kw.pop("train", {}))
     return Trainer(data, path, seed=3, model_config=ModelConfig(latent_dim=1, hidden_dim=32), guide_config=GuideConfig(combiner_hidden=16),
-                   config=cfg, progress=False, init_config=kw.pop("init", FAST_INIT), grid_config=FAST_GRID, **kw)
+                   config=cfg, progress=False, init_config=kw.pop("init", FAST_INIT), grid_config=kw.pop("grid", FAST_GRID), **kw)
 
 
 def test_trainer_starts_from_the_grid_fit_and_resumes_without_refitting(data, tmp_path):
@@ -78,6 +78,8 @@ def test_trainer_starts_from_the_grid_fit_and_resumes_without_refitting(data, tm
     tr = _trainer(data, path)
     report = tr.init_report
     assert report["method"] == "grid-em" and report["episodes"] == 400 and report["landmark_distance"] is not None
+    # the landmarks were found in the data: the two wall signals
+    assert report["landmarks"] == [0, 1] and report["landmark_search"]["source"] == "found"
     # the transition is the grid's moves, the clock includes the start
     assert torch.allclose(tr.model.transition.offset[:, 0], torch.tensor(report["moves"]), atol=1e-4)
     assert tr.elapsed_s == pytest.approx(report["seconds_total"]) and tr.elapsed_s > 0
@@ -102,16 +104,27 @@ def test_pretraining_without_rewards_starts_from_the_grid_fit(data, tmp_path):
 
 def test_too_few_wall_sightings_give_one_clear_error(tmp_path):
     small = collect_random(6, seed=0, n_steps=5)
+    named = GridEMConfig(iters=4, walls_at=3, freeze_moves=1, smooth_iters=2, landmarks=(0, 1))
     with pytest.raises(TrainingError, match="grid-em start: too few steps are placed from both landmarks"):
-        _trainer(small, tmp_path / "m.pt", init=InitConfig(method="grid-em", episodes=20))
+        _trainer(small, tmp_path / "m.pt", init=InitConfig(method="grid-em", episodes=20), grid=named)
     assert not (tmp_path / "m.pt").exists()
+
+
+def test_a_start_without_landmarks_falls_back_and_says_so(tmp_path):
+    # too few wall sightings to find the landmarks: the unanchored start, a warning, and the report says why
+    small = collect_random(6, seed=0, n_steps=5)
+    with pytest.warns(LandmarkWarning, match="no landmarks found in the data"):
+        tr = _trainer(small, tmp_path / "m.pt", init=FAST_INIT)
+    report = tr.init_report
+    assert report["landmarks"] is None and report["landmark_distance"] is None
+    assert report["landmark_search"]["source"] == "none found" and "landmark_min_steps" in report["landmark_search"]["reason"]
 
 
 def test_delip_train_takes_the_start_on_the_command_line(tmp_path, capsys):
     small = collect_random(6, seed=0, n_steps=5)
     small.save(tmp_path / "d.npz")
     rc = cli_main(["train", "--data", str(tmp_path / "d.npz"), "--seed", "0", "--out", str(tmp_path / "m.pt"), "--init-method", "grid-em",
-                   "--grid-iters", "2", "--grid-walls-at", "2", "--no-progress"])
+                   "--grid-iters", "2", "--grid-walls-at", "2", "--grid-landmarks", "0", "1", "--no-progress"])
     assert rc == 2
     err = capsys.readouterr().err
     assert "too few steps are placed from both landmarks" in err and "Traceback" not in err

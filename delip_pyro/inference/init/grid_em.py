@@ -4,6 +4,7 @@ The latent is a position on a grid, each action shifts it by a learned amount, a
 and reward means are free per grid cell: exact inference, no network. From a flat start EM lands in
 a compressed world with doors missing (docs/findings.md#why-the-grid-em-start); rebuilding the maps by dead reckoning
 from the two landmark signals (the walls), once EM has found the moves, finds the task's world.
+Which signals are landmarks is found in the data (:func:`find_landmarks`) unless named.
 :mod:`.start` uses the fit as the DELIP model's start; the probe
 ``research/probe_grid_em.py`` explores it.
 """
@@ -12,7 +13,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+import warnings
+from dataclasses import asdict, dataclass, replace
 from typing import Callable, Literal
 
 import torch
@@ -23,6 +25,10 @@ from .grid_hmm import move_matrices, resolvable_scale, smooth
 
 class GridEMError(ValueError):
     """The grid EM cannot run on these data or settings; the message says why."""
+
+
+class LandmarkWarning(UserWarning):
+    """No signal in the data qualifies as a landmark: the grid EM runs without the anchored rebuild."""
 
 
 @dataclass(frozen=True)
@@ -44,10 +50,13 @@ class GridEMConfig:
     init_noise: float = 0.05
     smooth_start: float = 4.0  # blur width after the first M-step, falling to 0 (coarse to fine)
     smooth_iters: int = 30
-    # the task-specific assumption of the anchored start: observation channels that each fire in one
-    # contiguous region at one end of the world (here "left wall" and "right wall"), in that order
-    landmarks: tuple[int, ...] = (0, 1)
-    landmark_threshold: float = 0.5
+    # the anchored start's landmarks: two observation channels that each fire in one contiguous
+    # region at one end of the world (here the left and right wall); None: found in the data
+    # (find_landmarks). Their order does not matter: the rebuild reads the orientation from the data
+    landmarks: tuple[int, ...] | None = None
+    landmark_threshold: float = 0.5  # a signal above it is "on"
+    landmark_persistence: float = 0.9  # find_landmarks: an action keeps a signal on if P(on next | on, action) >= this
+    landmark_min_steps: int = 20  # find_landmarks: steps a signal must be on to be considered
     anchor_bin: float = 0.5  # resolution of the dead-reckoned frames
     min_anchor_overlap: int = 50  # steps the two landmark frames must share to be placed
 
@@ -69,15 +78,23 @@ class GridEMConfig:
             problems.append(f"walls_at ({self.walls_at}) is past the last iteration (iters {self.iters}): the maps would never be anchored; lower it, or 0 for never")
         if self.start not in ("flat", "walls"):
             problems.append(f"start must be 'flat' or 'walls', got {self.start!r}")
-        if len(self.landmarks) != 2 or len(set(self.landmarks)) != 2:
-            problems.append(f"landmarks must name two different observation channels, got {self.landmarks}")
+        if self.landmarks is not None and (len(self.landmarks) != 2 or len(set(self.landmarks)) != 2 or min(self.landmarks) < 0):
+            problems.append(f"landmarks must name two different observation channels (or none, to find them), got {self.landmarks}")
+        if not 0 < self.landmark_persistence <= 1:
+            problems.append(f"landmark_persistence must be in (0, 1], got {self.landmark_persistence}")
+        if self.landmark_min_steps < 1:
+            problems.append(f"landmark_min_steps must be >= 1, got {self.landmark_min_steps}")
         if problems:
             raise GridEMError("; ".join(problems))
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        d["landmarks"] = list(self.landmarks)
+        d["landmarks"] = None if self.landmarks is None else list(self.landmarks)
         return d
+
+    def anchored(self) -> bool:
+        """Whether the fit uses the landmarks (an anchored start or a rebuild)."""
+        return self.start == "walls" or self.walls_at > 0
 
     def grid(self, dtype=torch.float64) -> torch.Tensor:
         """The latent grid ``[G]``."""
@@ -127,6 +144,82 @@ def blur(grid: torch.Tensor, values: torch.Tensor | None, width: float) -> torch
     return (k / k.sum(1, keepdim=True)) @ values
 
 
+def find_landmarks(obs, act, config: GridEMConfig | None = None, n_actions: int | None = None) -> tuple[tuple[int, int] | None, dict]:
+    """The two landmark channels of ``obs [B, T, K]`` under ``act [B, T]``, or None, and a report.
+
+    A data-only test per channel: with "on" = above ``landmark_threshold``, the persistence
+    ``P(on at t+1 | on at t, a_t = a)`` per action. A signal at one end of the world stays on under
+    the actions that do not move the robot, and under the one that pushes it against that end; the
+    others turn it off. A signal inside the world (a door) stays on only under the actions that do
+    not move. So the actions that keep every persistent signal on are the no-move ones; a landmark
+    is a channel, on for at least ``landmark_min_steps`` steps, that exactly one further action
+    keeps on (its pushing action), and two landmarks are at opposite ends when their pushing
+    actions differ. On the doors task (2,000 random-policy episodes, seeds 0-4; docs/findings.md,
+    "Can the start find its own landmarks?") the persistence under left / right / open was
+    1.00 / 0.26-0.29 / 1.00 for the left wall, 0.26-0.28 / 1.00 / 1.00 for the right wall and
+    0.49-0.51 / 0.49-0.50 / 1.00 for the doors, against the 0.9 of ``landmark_persistence``.
+    Trying every pair of signals and keeping the fit with the best held-out likelihood would cost
+    a grid-EM run (minutes) per pair; this test takes 0.1 s on 2,000 episodes.
+
+    The pair is ordered by pushing action (on the doors task: left wall, right wall). The report
+    (JSON-ready) holds, per channel, the steps on and the persistence per action (None where no
+    step took it), the no-move actions, each candidate's pushing action, the pair and, where none
+    qualifies, the reason."""
+    config = config or GridEMConfig()
+    K = obs.shape[-1]
+    A = int(act.max()) + 1 if n_actions is None else n_actions
+    on = (obs > config.landmark_threshold).double()
+    onehot = torch.nn.functional.one_hot(act[:, :-1], A).double()
+    n_on = torch.einsum("btk,bta->ka", on[:, :-1], onehot)  # [K, A]: steps on, then action a
+    n_stay = torch.einsum("btk,bta->ka", on[:, :-1] * on[:, 1:], onehot)  # ... and on at the next step
+    on_steps, persistence, keeps = n_on.sum(1).long().tolist(), [], []
+    for k in range(K):
+        row = [round(float(n_stay[k, x] / n_on[k, x]), 3) if n_on[k, x] > 0 else None for x in range(A)]
+        persistence.append(row)
+        defined = on_steps[k] >= config.landmark_min_steps and None not in row
+        keeps.append({x for x in range(A) if row[x] >= config.landmark_persistence} if defined else None)
+    persistent = [s for s in keeps if s]
+    stay = set.intersection(*persistent) if persistent else set()
+    candidates = {}  # channel -> its pushing action
+    for k, s in enumerate(keeps):
+        if s is not None and len(s) < A and stay < s and len(s - stay) == 1:
+            candidates[k] = next(iter(s - stay))
+
+    def margin(k):  # the gap between the actions that keep channel k on and those that turn it off
+        row = persistence[k]
+        return min(row[x] for x in keeps[k]) - max(row[x] for x in range(A) if x not in keeps[k])
+
+    best = {}  # pushing action -> the clearest candidate that it pushes
+    for k in sorted(candidates, key=lambda k: (-margin(k), -on_steps[k], k)):
+        best.setdefault(candidates[k], k)
+    chosen = sorted(best.values(), key=lambda k: (-margin(k), k))[:2]  # more than two ends: the clearest two
+    found = tuple(sorted(chosen, key=lambda k: candidates[k])) if len(chosen) == 2 else None
+    reason = None
+    if found is None:
+        rare = [k for k in range(K) if keeps[k] is None]
+        if len(rare) == K:
+            reason = f"no signal is above {config.landmark_threshold} on at least {config.landmark_min_steps} steps (landmark_min_steps)"
+        else:
+            if not candidates:
+                reason = (f"no signal stays on under exactly one action besides those that keep every persistent signal on "
+                          f"(actions {sorted(stay)}; persistence >= {config.landmark_persistence})")
+            else:
+                reason = (f"only one end of the world has a landmark: channels {sorted(candidates)} stay on under action "
+                          f"{sorted(set(candidates.values()))} besides {sorted(stay)}; two are needed, at opposite ends")
+            if rare:
+                reason += f"; channels {rare} are on too rarely to judge (fewer than {config.landmark_min_steps} steps, landmark_min_steps)"
+    report = {
+        "threshold": config.landmark_threshold,
+        "on_steps": on_steps,
+        "persistence": persistence,  # [channel][action]
+        "no_move_actions": sorted(stay),
+        "pushing_action": {str(k): v for k, v in candidates.items()},
+        "landmarks": None if found is None else list(found),
+        "reason": reason,
+    }
+    return found, report
+
+
 def _landmark_frames(obs, act, moves, config: GridEMConfig) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Per landmark: each step's dead-reckoned offset from the episode's last sighting of it (or,
     before the first sighting, back from that one) ``[B, T]``, and a mask of the steps so placed."""
@@ -161,6 +254,11 @@ def wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config: Gri
     config = config or GridEMConfig()
     B, T = act.shape
     n_actions = len(moves)
+    if config.landmarks is None:
+        found, search = find_landmarks(obs, act, config, n_actions)
+        if found is None:
+            raise GridEMError(f"no landmarks found in the data: {search['reason']}; name them with --grid-landmarks")
+        config = replace(config, landmarks=found)
     frames = _landmark_frames(obs, act, moves, config)
     # moves learned mirrored (left = +) put the left landmark on the latent's right: search in the mirror
     placed_left = frames[0][0][frames[0][1]]
@@ -225,6 +323,10 @@ class GridFit:
     final_ll: float  # per step, with the final maps and moves
     landmark_distance: float | None  # of the last wall-anchored rebuild
     seconds: float = 0.0
+    landmarks: tuple[int, ...] | None = None  # the channels the maps were anchored on (None: not anchored)
+    # how they were chosen: "given" (GridEMConfig.landmarks), "found" or "none found" (find_landmarks),
+    # with find_landmarks' report (the persistence per channel and action); None when the fit is not anchored
+    landmark_search: dict | None = None
 
 
 def fit_grid_em(
@@ -246,9 +348,16 @@ def fit_grid_em(
     action (with ``learn_moves``, where they start; None: random); ``start_maps`` replace the configured start;
     ``episodes_at(it)`` may choose a mask ``[B]`` of the episodes each iteration fits; ``log`` gets
     a line per iteration, ``on_iteration(it, log-likelihood per step, moves)`` a call. ``n_actions``
-    sizes the random moves when ``moves`` is None."""
+    sizes the random moves when ``moves`` is None.
+
+    With ``config.landmarks`` None the landmarks are found in ``obs`` (:func:`find_landmarks`);
+    where no pair qualifies, the fit falls back to the unanchored flat start (no rebuild, as
+    ``walls_at`` 0 and ``start`` "flat"), says why in a :class:`LandmarkWarning` and the log, and
+    records it in ``GridFit.landmark_search``. Such a fit often misses doors
+    (docs/findings.md#why-the-grid-em-start); naming the landmarks anchors it."""
     config = config or GridEMConfig()
     t0 = time.perf_counter()
+    config, landmark_search = _choose_landmarks(obs, act, config, n_actions if moves is None else len(moves), log)
     gen = torch.Generator().manual_seed(seed)
     dtype = obs.dtype
     grid = config.grid(dtype)
@@ -292,4 +401,30 @@ def fit_grid_em(
         if log:
             log(f"grid EM iteration {it + 1}/{config.iters}: log p per step {history[-1]:.4f}, moves {[round(m, 2) for m in moves]}")
     ll, gamma = smooth(log_p0, P, emission_log_density(obs, act, rew, o_map, r_map, sd), act)
-    return GridFit(grid, o_map, r_map, moves, gamma.sum((0, 1)), history, float(ll.mean() / act.shape[1]), distance, time.perf_counter() - t0)
+    return GridFit(grid, o_map, r_map, moves, gamma.sum((0, 1)), history, float(ll.mean() / act.shape[1]), distance,
+                   time.perf_counter() - t0, config.landmarks if config.anchored() else None, landmark_search)
+
+
+def _choose_landmarks(obs, act, config: GridEMConfig, n_actions: int, log) -> tuple[GridEMConfig, dict | None]:
+    """The configuration the fit runs with (its landmarks named, or not anchored where none are
+    found) and the search's report (None when the fit does not use landmarks)."""
+    if not config.anchored():
+        return config, None
+    K = obs.shape[-1]
+    if config.landmarks is not None and max(config.landmarks) >= K:
+        raise GridEMError(f"landmarks {list(config.landmarks)} name a signal the data do not have (they have {K}: 0-{K - 1})")
+    found, search = find_landmarks(obs, act, config, n_actions)
+    if config.landmarks is not None:
+        return config, {"source": "given", **search, "landmarks": list(config.landmarks), "found_in_data": search["landmarks"]}
+    if found is None:
+        message = (f"grid EM: no landmarks found in the data ({search['reason']}); the maps are not anchored "
+                   f"(flat start, no rebuild), and such a fit often misses doors; name two landmark signals "
+                   f"with --grid-landmarks to anchor it")
+        warnings.warn(message, LandmarkWarning, stacklevel=3)
+        if log:
+            log(message)
+        return replace(config, start="flat", walls_at=0), {"source": "none found", **search}
+    if log:
+        log(f"grid EM: landmarks {list(found)} found in the data (persistence per action "
+            f"{[search['persistence'][k] for k in found]}, no-move actions {search['no_move_actions']})")
+    return replace(config, landmarks=found), {"source": "found", **search}

@@ -177,6 +177,8 @@ def initialize_from_grid_em(
         "method": "grid-em",
         "episodes": n,
         "moves": [round(m, 4) for m in fit.moves],
+        "landmarks": None if fit.landmarks is None else list(fit.landmarks),  # the signals the maps were anchored on
+        "landmark_search": fit.landmark_search,  # given or found (find_landmarks: persistence per signal and action)
         "landmark_distance": fit.landmark_distance,
         "grid_log_likelihood_per_step": fit.final_ll,
         "doors_along_latent": doors,
@@ -185,7 +187,8 @@ def initialize_from_grid_em(
         "seconds": {"grid_em": round(t1 - t0, 1), "regression": round(t2 - t1, 1), "sleep": round(t3 - t2, 1)},
     }
     if log:
-        log(f"grid-em start: moves {report['moves']}, doors along the latent {doors}, regression rmse "
+        source = (fit.landmark_search or {}).get("source", "not used")
+        log(f"grid-em start: landmarks {report['landmarks']} ({source}), moves {report['moves']}, doors along the latent {doors}, regression rmse "
             f"{errors['observation_rmse']:.3f}, {report['seconds']}")
     return report
 
