@@ -113,9 +113,11 @@ def test_keys_separate_rewards_from_observations():
 
 def test_tiger_plans_with_the_same_pomcp():
     tiger = Tiger()
-    _, sure = _search(tiger, np.zeros(100, dtype=int), sims=400, max_depth=3, discount=0.95, c=110.0)
+    # tiger on the left for sure: opening the right door pays at once (at depth 3 it leads listening
+    # then opening by only 0.55, less than the random rollouts' noise, so neither wins reliably)
+    _, sure = _search(tiger, np.zeros(100, dtype=int), sims=400, max_depth=1, discount=0.95, c=110.0)
     assert sure.backend == "python"
-    assert sure.action == 2  # tiger on the left: open the right door
+    assert sure.action == 2
     _, unsure = _search(tiger, np.array([0, 1] * 50), sims=2000, max_depth=3, discount=0.95, c=110.0)
     assert unsure.action == 0  # 50/50: listen first
     with pytest.raises(ValueError, match="compiled"):
@@ -132,7 +134,8 @@ def test_tiger_filter_and_agent_with_the_generic_parts():
     for _ in range(3):
         pf.update(0, 0, -1.0, rng)  # listen, hear the tiger on the left, three times
     assert pf.weights[pf.particles == 0].sum() > 0.95
-    agent = POMCPAgent(Tiger(), POMCPConfig(simulations=300, max_depth=3, c=110.0), FilterConfig(n_particles=200))
+    # depth 1, as above: deeper, listening once more is nearly as good and the search picks either
+    agent = POMCPAgent(Tiger(), POMCPConfig(simulations=300, max_depth=1, c=110.0), FilterConfig(n_particles=200))
     agent.reset(0, np.random.default_rng(1))
     for _ in range(3):
         agent.act()
@@ -349,6 +352,11 @@ def test_bad_keys_are_one_clear_error():
         planner.search(np.array([0, 1]), None, np.random.default_rng(0))
 
 
-def test_batch_size_is_validated():
+def test_batch_size_is_validated_and_defaults_to_16_waves():
     with pytest.raises(ValueError, match="batch_size"):
         POMCPConfig(batch_size=0)
+    assert POMCPConfig().wave_size == 125 and POMCPConfig(simulations=300).wave_size == 18
+    assert POMCPConfig(simulations=10).wave_size == 1 and POMCPConfig(batch_size=7).wave_size == 7
+    sim = _Counting()
+    POMCP(sim, POMCPConfig(simulations=160, max_depth=1)).search(np.array([0, 1]), None, np.random.default_rng(0))
+    assert [n for n, _ in sim.calls] == [10] * 16  # depth 1: one step per wave, no rollout

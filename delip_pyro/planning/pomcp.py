@@ -4,8 +4,8 @@ The tree holds histories: action statistics per node, children keyed by the simu
 ``observation_key`` of (observation, reward). Root states are drawn from a particle belief; after
 the real step the subtree under (action, key) is kept. A simulator that offers a compiled step gets
 the numba search in :mod:`._kernels`. Any other simulator (a discrete Tiger, say) gets the generic
-path: the same tree and kernels, with simulations run in waves of ``batch_size`` that call the
-simulator's batched ``step`` once per depth level of the wave.
+path: the same tree and kernels, with simulations run in waves (``POMCPConfig.batch_size``) that
+call the simulator's batched ``step`` once per depth level of the wave.
 """
 
 from __future__ import annotations
@@ -21,6 +21,9 @@ from .simulator import SimulatorError, compiled_of
 from . import _kernels as K
 
 
+AUTO_WAVES = 16  # waves per search when POMCPConfig.batch_size is None
+
+
 @dataclass(frozen=True)
 class POMCPConfig:
     """Search parameters; defaults are the paper's (2,000 simulations, rollouts to depth 30)."""
@@ -31,9 +34,9 @@ class POMCPConfig:
     discount: float = 0.95  # gamma inside the search
     reuse_tree: bool = True  # keep the subtree under the real (action, key) after a step
     backend: Literal["auto", "compiled", "python"] = "auto"
-    # generic path only: simulations per wave, each depth level of a wave one batched step call
-    # (1: one at a time, the sequential search; docs/findings.md#planning-speed for the choice)
-    batch_size: int = 64
+    # generic path only: simulations per wave, each depth level of a wave one batched step call;
+    # None: 1/16 of the simulations (16 waves: docs/findings.md#planning-speed); 1: the sequential search
+    batch_size: int | None = None
 
     def __post_init__(self) -> None:
         problems = []
@@ -47,10 +50,15 @@ class POMCPConfig:
             problems.append(f"discount must be in (0, 1], got {self.discount}")
         if self.backend not in ("auto", "compiled", "python"):
             problems.append(f"backend must be auto, compiled or python, got {self.backend!r}")
-        if not (isinstance(self.batch_size, int) and self.batch_size >= 1):
-            problems.append(f"batch_size must be a positive integer, got {self.batch_size!r}")
+        if self.batch_size is not None and not (isinstance(self.batch_size, int) and self.batch_size >= 1):
+            problems.append(f"batch_size must be a positive integer or None, got {self.batch_size!r}")
         if problems:
             raise ValueError("invalid POMCPConfig: " + "; ".join(problems))
+
+    @property
+    def wave_size(self) -> int:
+        """Simulations per wave of the generic path: ``batch_size``, or ``simulations // 16`` (at least 1)."""
+        return self.batch_size if self.batch_size is not None else max(1, self.simulations // AUTO_WAVES)
 
 
 @dataclass
@@ -169,7 +177,7 @@ class POMCP:
         return depth
 
     def _search_waves(self, particles, w, rng) -> int:
-        """The generic path: ``batch_size`` simulations at a time, one batched ``step`` per depth level.
+        """The generic path: ``wave_size`` simulations at a time, one batched ``step`` per depth level.
 
         The tree work (UCB1 with virtual visits, following or adding children, backups) runs in the
         kernels of :mod:`._kernels`; Python calls the simulator and draws the random numbers.
@@ -177,7 +185,7 @@ class POMCP:
         cfg, t = self.config, self._tree
         particles = np.asarray(particles)
         idx = rng.choice(len(particles), size=cfg.simulations, p=w / w.sum())
-        B, D, A = min(cfg.batch_size, cfg.simulations), cfg.max_depth, self.n_actions
+        B, D, A = min(cfg.wave_size, cfg.simulations), cfg.max_depth, self.n_actions
         cap = t["visits"].shape[0]
         vl_visits, seen = np.zeros(cap, dtype=np.int64), np.zeros(cap, dtype=np.int64)
         vl_q = np.zeros((cap, A), dtype=np.int64)
