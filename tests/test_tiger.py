@@ -1,5 +1,9 @@
 """The shipped Tiger example against the classic definition (Kaelbling, Littman and Cassandra 1998),
-and the episode loop that scores it."""
+the episode loop that scores it, and scripts/plan_tiger.py."""
+
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +14,8 @@ from delip_pyro.planning.examples.tiger import (HEAR_LEFT, HEAR_RIGHT, LISTEN, O
                                                 TIGER_RIGHT, Tiger, run_episodes)
 from delip_pyro.planning.filtering import FilterConfig
 from delip_pyro.planning.simulator import Simulator
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # the classic problem, written out by hand: T[a][s][s'], O[a][s'][o], R[s][a]
 CLASSIC_T = {LISTEN: [[1.0, 0.0], [0.0, 1.0]], OPEN_LEFT: [[0.5, 0.5], [0.5, 0.5]], OPEN_RIGHT: [[0.5, 0.5], [0.5, 0.5]]}
@@ -97,3 +103,9 @@ def test_pomcp_plans_tiger_through_the_generic_path():
     assert rand["mean_discounted_return"] < -150  # openings at random lose 45 on average
     assert res["mean_discounted_return"] > rand["mean_discounted_return"] + 100
 
+
+def test_the_script_prints_the_discounted_return():
+    cmd = [sys.executable, str(ROOT / "scripts" / "plan_tiger.py"), "--episodes", "2", "--steps", "5",
+           "--simulations", "200"]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    assert "python path" in out and out.strip().splitlines()[-1].startswith("discounted return: ")
