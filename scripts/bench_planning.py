@@ -321,27 +321,6 @@ def main(argv=None) -> int:
           f"mean return {ours['mean_return']:.2f} +- {ours['stderr_return']:.2f}, regret {ours['mean_regret']:.2f}")
     figures = {"ours": ours["seconds_per_step"], "ours_return": ours["mean_return"]}
 
-    n_generic = args.episodes if args.generic_episodes is None else args.generic_episodes
-    if n_generic > 0:
-        generic_cfg = dataclasses.replace(pomcp, backend="python", batch_size=args.batch_size)
-        wave = generic_cfg.wave_size
-        generic = OracleAgent(config, generic_cfg, filt)
-        generic.planner.search(np.zeros(1), None, np.random.default_rng(0))
-        gen = evaluate_agent(generic, n_generic, args.seed, config, progress=False)
-        comp = ours if n_generic == args.episodes else evaluate_agent(oracle, n_generic, args.seed, config,
-                                                                      progress=False)
-        ratio = gen["seconds_per_step"] / comp["seconds_per_step"]
-        print(f"delip_pyro POMCP, true simulator through the generic path ({wave} simulations per "
-              f"wave), {n_generic} episodes: {gen['seconds_per_step'] * 1e3:.2f} ms per step, mean return "
-              f"{gen['mean_return']:.2f} +- {gen['stderr_return']:.2f}; compiled on the same episodes "
-              f"{comp['seconds_per_step'] * 1e3:.2f} ms per step, mean return {comp['mean_return']:.2f} +- "
-              f"{comp['stderr_return']:.2f}")
-        print(f"generic_vs_compiled_time: {ratio:.1f}")
-        figures.update(generic=gen["seconds_per_step"], generic_return=gen["mean_return"],
-                       generic_stderr=gen["stderr_return"], generic_episodes=n_generic,
-                       compiled_same_episodes=comp["seconds_per_step"], compiled_return=comp["mean_return"],
-                       compiled_stderr=comp["stderr_return"], generic_vs_compiled_time=ratio)
-
     if args.model:
         from delip_pyro.inference.loading import load_model
 
@@ -372,6 +351,27 @@ def main(argv=None) -> int:
         figures["speedup_learned_vs_pomdp_py"] = peer["seconds_per_step"] / learned["seconds_per_step"]
         figures["speedup_vs_pomdp_py"] = peer["seconds_per_step"] / ours["seconds_per_step"]
         print(f"speedup_learned_vs_pomdp_py: {figures['speedup_learned_vs_pomdp_py']:.1f}")
+    # last: the compiled path and pomdp_py above are timed back to back, under the same load
+    n_generic = args.episodes if args.generic_episodes is None else args.generic_episodes
+    if n_generic > 0:
+        generic_cfg = dataclasses.replace(pomcp, backend="python", batch_size=args.batch_size)
+        wave = generic_cfg.wave_size
+        generic = OracleAgent(config, generic_cfg, filt)
+        generic.planner.search(np.zeros(1), None, np.random.default_rng(0))
+        gen = evaluate_agent(generic, n_generic, args.seed, config, progress=False)
+        comp = ours if n_generic == args.episodes else evaluate_agent(oracle, n_generic, args.seed, config,
+                                                                      progress=False)
+        ratio = gen["seconds_per_step"] / comp["seconds_per_step"]
+        print(f"delip_pyro POMCP, true simulator through the generic path ({wave} simulations per "
+              f"wave), {n_generic} episodes: {gen['seconds_per_step'] * 1e3:.2f} ms per step, mean return "
+              f"{gen['mean_return']:.2f} +- {gen['stderr_return']:.2f}; compiled on the same episodes "
+              f"{comp['seconds_per_step'] * 1e3:.2f} ms per step, mean return {comp['mean_return']:.2f} +- "
+              f"{comp['stderr_return']:.2f}")
+        print(f"generic_vs_compiled_time: {ratio:.1f}")
+        figures.update(generic=gen["seconds_per_step"], generic_return=gen["mean_return"],
+                       generic_stderr=gen["stderr_return"], generic_episodes=n_generic,
+                       compiled_same_episodes=comp["seconds_per_step"], compiled_return=comp["mean_return"],
+                       compiled_stderr=comp["stderr_return"], generic_vs_compiled_time=ratio)
     if args.out:
         atomic_write_json(args.out, run_metadata(args.seed, vars(args), figures=figures))
     if not args.skip_pomdp_py:
