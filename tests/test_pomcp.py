@@ -360,3 +360,13 @@ def test_batch_size_is_validated_and_defaults_to_16_waves():
     sim = _Counting()
     POMCP(sim, POMCPConfig(simulations=160, max_depth=1)).search(np.array([0, 1]), None, np.random.default_rng(0))
     assert [n for n, _ in sim.calls] == [10] * 16  # depth 1: one step per wave, no rollout
+
+
+def test_a_learned_simulator_calling_its_networks_plans_through_the_waves():
+    from delip_pyro.planning.learned_simulator import LearnedSimulator, LearnedSimulatorConfig
+    from delip_pyro.testing import DoorsReferenceModel
+
+    sim = LearnedSimulator(DoorsReferenceModel(), LearnedSimulatorConfig(tabulate=False))
+    planner, res = _search(sim, np.full((100, 1), 6.1), sims=256, max_depth=8)  # latents [n, 1]
+    assert res.backend == "python" and res.visits.sum() == 256
+    assert res.action == OPEN
