@@ -34,7 +34,7 @@ demo: $(STAMP)
 	mkdir -p $(DEMO_DIR)
 	$(VENV)/bin/delip collect --episodes 1000 --seed $(SEED) --out $(DEMO_DIR)/random.npz --force
 	$(VENV)/bin/delip info $(DEMO_DIR)/random.npz
-	$(VENV)/bin/delip train --data $(DEMO_DIR)/random.npz --seed $(SEED) --out $(DEMO_DIR)/model.pt --force --time-budget-s 60 --init-sleep-steps 300 --no-progress
+	$(VENV)/bin/delip train --data $(DEMO_DIR)/random.npz --seed $(SEED) --out $(DEMO_DIR)/model.pt --force --time-budget-s 60 --init-guide-steps 300 --no-progress
 	$(VENV)/bin/delip evaluate-model --model $(DEMO_DIR)/model.pt --out $(DEMO_DIR)/model_eval.json --force
 	$(VENV)/bin/delip plan --model $(DEMO_DIR)/model.pt --episodes 3 --seed $(SEED) --out $(DEMO_DIR)/plan_delip.json --force --no-progress
 	$(VENV)/bin/delip plan --oracle --episodes 3 --seed $(SEED) --out $(DEMO_DIR)/plan_oracle.json --force --no-progress

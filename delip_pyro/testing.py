@@ -66,8 +66,8 @@ def fit_reference_model(model, data: TrajectoryDataset, steps: int = 1500, lr: f
     true ones (latent = position), observation and reward nets regressed on the data's true
     positions, then frozen. For testing guides and posteriors apart from model learning. Returns the
     final negative log-likelihood per step of the regression."""
-    if model.latent_dim != 1 or model.config.transition != "linear":
-        raise ValueError("fit_reference_model needs a 1-D model with the linear transition")
+    if model.latent_dim != 1 or model.config.transition not in ("linear", "bounded"):
+        raise ValueError("fit_reference_model needs a 1-D model with the linear or bounded transition")
     env = data.env_config
     gen = torch.Generator().manual_seed(seed)
     x = torch.as_tensor(data.positions.reshape(-1, 1), dtype=torch.float32)
@@ -78,6 +78,8 @@ def fit_reference_model(model, data: TrajectoryDataset, steps: int = 1500, lr: f
         model.prior_loc.fill_(env.init_mean)
         model.prior_log_var.fill_(2 * math.log(env.init_std))
         model.transition.A.fill_(1.0)
+        if model.transition.bounded:  # the world's walls
+            model.transition.low.fill_(env.x_min), model.transition.high.fill_(env.x_max)
         model.transition.offset.copy_(torch.tensor([[-env.step_size], [env.step_size], [0.0]]))
         model.transition.log_var.fill_(2 * math.log(max(env.motion_noise, 1e-2)))
     opt = torch.optim.Adam(list(model.observation.parameters()) + list(model.reward.parameters()), lr=lr)

@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from delip_pyro.data import collect_random
+from delip_pyro.envs import DoorsConfig
 from delip_pyro.diagnostics.plots import plot_diagnostic
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model
 from delip_pyro.inference.guide import GuideConfig
@@ -37,7 +38,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--episodes", type=int, default=8000)
-    p.add_argument("--budget-s", type=float, default=900.0, help="training wall-clock budget per seed")
+    p.add_argument("--budget-s", type=float, default=0.0, help="training wall-clock budget per seed (default 0: delip train's own step limit)")
+    p.add_argument("--layout", choices=("task", "second"), default="task", help="the task's doors, or doors at -9, -2, 5, 10 with the goal at index 3")
     p.add_argument("--out", default="runs/quality", help="folder for checkpoints and results")
     p.add_argument("--train", default="{}", help="JSON of TrainConfig overrides")
     p.add_argument("--model", default="{}", help="JSON of ModelConfig overrides")
@@ -50,20 +52,22 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
     out = Path(args.out)
-    # the wall-clock budget alone ends training (no step limit) unless --train sets one
-    tc = TrainConfig(**{"time_budget_s": args.budget_s, "max_steps": 0, **json.loads(args.train)})
+    # a wall-clock budget, if given, replaces the step limit (unless --train sets one)
+    budget = {"time_budget_s": args.budget_s, "max_steps": 0} if args.budget_s else {}
+    tc = TrainConfig(**{**budget, **json.loads(args.train)})
+    env = DoorsConfig() if args.layout == "task" else DoorsConfig(doors=(-9.0, -2.0, 5.0, 10.0), goal_door=3)
     mc, gc = ModelConfig(**json.loads(args.model)), GuideConfig(**json.loads(args.guide))
     ic, grc = InitConfig(**json.loads(args.init)), GridEMConfig(**json.loads(args.grid))
     rows = []
     for seed in args.seeds:
         ck = out / f"seed{seed}.pt"
-        data = collect_random(args.episodes, seed=seed)
+        data = collect_random(args.episodes, seed=seed, config=env)
         t0 = time.perf_counter()
         resume = args.resume and ck.exists()
         summary = Trainer(data, ck, seed, mc, gc, tc, resume=resume, force=args.force, progress=True, init_config=ic, grid_config=grc).run()
         minutes = (time.perf_counter() - t0) / 60
         model, guide, _ = load_model_and_guide(ck)
-        held = collect_random(args.eval_episodes, seed=HELDOUT_SEED_OFFSET + seed)
+        held = collect_random(args.eval_episodes, seed=HELDOUT_SEED_OFFSET + seed, config=env)
         res = evaluate_model(model, guide, held, DiagnosticConfig(), seed=seed)
         plot_diagnostic(res, out / f"seed{seed}.png")
         res.pop("grid")
@@ -72,7 +76,14 @@ def main(argv=None) -> int:
             "doors_found": res["doors_found"],
             "goal_reward_found": res["goal_reward_found"],
             "r2": round(res["alignment"]["r2_position_on_latent"], 3),
+            "spurious_door_regions": res["spurious_door_regions"],
+            "guide_r2": round(res["alignment"]["guide_r2_position_on_latent"], 3),
             "heldout_elbo_per_step": round(res["heldout_elbo_per_step"], 3),
+            "heldout_iwae_per_step": res.get("heldout_iwae_per_step"),
+            "exact_log_likelihood_per_step": res["heldout_log_likelihood_per_step"],
+            "elbo_gap_per_step": None if res["heldout_log_likelihood_per_step"] is None else round(res["heldout_log_likelihood_per_step"] - res["heldout_elbo_per_step"], 3),
+            # the model's exact held-out log-likelihood after training less the start's (the trainer's episodes)
+            "exact_vs_start": _exact_vs_start(summary),
             "k_step_accuracy": res["k_step_accuracy"],
             "no_door_baseline_accuracy": res["no_door_baseline_accuracy"],
             "minutes": round(minutes, 2),
@@ -84,10 +95,25 @@ def main(argv=None) -> int:
         rows.append(row)
         atomic_write_json(out / f"seed{seed}.json", res)
         print(json.dumps(row), flush=True)
-    ok = sum(r["doors_found"] == 4 and r["goal_reward_found"] for r in rows)
-    print(f"all 4 doors and the goal reward: {ok} of {len(rows)} seeds; doors per seed {[r['doors_found'] for r in rows]}")
+    ok = sum(r["doors_found"] == 4 and r["goal_reward_found"] and not r["spurious_door_regions"] for r in rows)
+    print(f"all 4 doors, the goal reward and no spurious door: {ok} of {len(rows)} seeds; doors per seed {[r['doors_found'] for r in rows]}")
+    print(f"guide_r2_min: {_worst(rows, 'guide_r2', min)} elbo_gap_max: {_worst(rows, 'elbo_gap_per_step', max)} "
+          f"exact_vs_start_min: {_worst(rows, 'exact_vs_start', min)}")
     atomic_write_json(out / "summary.json", {"rows": rows, "successes": ok, **run_metadata(None, {"train": tc.to_dict(), "model": mc.to_dict(), "guide": gc.to_dict(), "init": ic.to_dict(), "grid": grc.to_dict()}, seeds=args.seeds)})
     return 0
+
+
+def _exact_vs_start(summary: dict) -> float | None:
+    """The exact held-out log-likelihood per step after training less the start's (None without a grid-em start or a 1-D latent)."""
+    start = (summary.get("init") or {}).get("exact_heldout_per_step")
+    end = summary.get("exact_heldout_per_step")
+    return None if start is None or end is None else round(end - start, 3)
+
+
+def _worst(rows: list[dict], key: str, pick) -> float | None:
+    """The worst value of ``key`` over the seeds (None if no seed has one)."""
+    values = [r[key] for r in rows if r.get(key) is not None]
+    return pick(values) if values else None
 
 
 if __name__ == "__main__":

@@ -73,7 +73,7 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--episodes", type=int, default=8000)
     p.add_argument("--latent-dim", type=int, default=1)
-    p.add_argument("--combiner", nargs="+", default=["residual", "full"], choices=["residual", "full"])
+    p.add_argument("--combiner", nargs="+", default=["residual", "full"], choices=["residual", "full", "smoother"])
     p.add_argument("--elbo", nargs="+", default=["trace", "jit"], choices=["trace", "jit"])
     p.add_argument("--no-epoch", action="store_true", help="skip the full-epoch measurement")
     p.add_argument("--seed", type=int, default=0)

@@ -47,7 +47,7 @@ def test_set_transition_uses_the_moves_on_the_first_coordinate():
     s = torch.tensor([[3.0, 2.0], [3.0, 2.0], [3.0, 2.0]])
     loc, _ = model.transition_params(s, torch.tensor([0, 1, 2]))
     assert torch.allclose(loc, torch.tensor([[3.9, 2.0], [1.9, 2.0], [3.05, 2.0]]))
-    with pytest.raises(InitializationError, match="needs the linear transition"):
+    with pytest.raises(InitializationError, match="needs the linear or bounded transition"):
         set_transition(DelipModel(ModelConfig(transition="gated")), (1.0, -1.0, 0.0))
 
 
@@ -59,7 +59,7 @@ def test_init_config_rejects_bad_values():
 
 
 FAST_GRID = GridEMConfig(iters=4, walls_at=3, freeze_moves=1, smooth_iters=2)
-FAST_INIT = InitConfig(method="grid-em", episodes=400, regress_steps=200, sleep_steps=20)
+FAST_INIT = InitConfig(method="grid-em", episodes=400, regress_steps=200, guide_steps=20)
 
 
 @pytest.fixture(scope="module")

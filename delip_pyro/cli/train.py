@@ -65,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
             init_config=dataclass_from_arguments(InitConfig, args, prefix="init"),
             grid_config=dataclass_from_arguments(GridEMConfig, args, prefix="grid"),
         )
+        print(trainer.schedule.describe(), flush=True)
         summary = trainer.run()
     except (CheckpointError, TrainingError) as e:
         raise CommandError(str(e)) from None

@@ -41,12 +41,13 @@ class GuideConfig:
     reward_input: bool = True  # False for reward-free pretraining (the guide never sees rewards)
     clamp_guide: bool = True  # the early variance clamp applies to the guide's components too
     init_log_var: float = -3.0
-    combiner: Literal["residual", "full"] = "residual"
+    # smoother: the move times a learned backward message (docs/findings.md#does-the-guide-localise)
+    combiner: Literal["residual", "full", "smoother"] = "smoother"
     init_start_spread: float = 5.0  # q(s_1)'s initial components sit at -spread..spread (the prior's scale)
 
     def __post_init__(self) -> None:
-        if self.combiner not in ("residual", "full"):
-            raise ValueError(f"combiner must be 'residual' or 'full', got {self.combiner!r}")
+        if self.combiner not in ("residual", "full", "smoother"):
+            raise ValueError(f"combiner must be 'residual', 'full' or 'smoother', got {self.combiner!r}")
         for name in ("rnn_hidden", "combiner_hidden", "n_components"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -72,6 +73,15 @@ class DelipGuide(nn.Module):
         self.in_summary = nn.Linear(2 * config.rnn_hidden, H)
         self.in_action = nn.Linear(A + 1, H, bias=False)  # a_{t-1} one-hot, or "none" at t=1
         self.in_state = nn.Linear(D, H, bias=False)  # used by the "full" combiner only
+        if config.combiner == "smoother":
+            self._smoother_heads(H, K, D)
+        else:
+            self._mixture_heads(H, K, D)
+        self.register_buffer("clamp_on", torch.tensor(0.0))
+
+    def _mixture_heads(self, H: int, K: int, D: int) -> None:
+        """The residual and full combiners' heads: a K-component mixture of steps, and its own for ``q(s_1)``."""
+        config = self.config
         self.out = nn.Linear(H, K + 2 * K * D)
         # q(s_1 | o, r, a) has its own head: where the episode starts is a wide, multimodal question
         # (which door was that?), unlike the narrow steps after it
@@ -80,7 +90,17 @@ class DelipGuide(nn.Module):
             self.out.bias[K + K * D :] = config.init_log_var
             self.out_start.bias[K : K + K * D] = torch.linspace(-config.init_start_spread, config.init_start_spread, K).repeat_interleave(D)
             self.out_start.bias[K + K * D :] = 2 * math.log(max(config.init_start_spread, 1e-3) / K)
-        self.register_buffer("clamp_on", torch.tensor(0.0))
+
+    def _smoother_heads(self, H: int, K: int, D: int) -> None:
+        """The smoother combiner's heads: the step's move ``(delta, log sigma^2)`` and a K-component
+        Gaussian backward message ``(logits, means, log-variances)``; ``q(s_1)`` starts from ``N(s_0, sigma_0)``."""
+        config = self.config
+        self.out_move = nn.Linear(H, 2 * D)
+        self.out_message = nn.Linear(H, K + 2 * K * D)
+        self.start_log_scale = nn.Parameter(torch.full((D,), math.log(config.init_start_spread)))
+        with torch.no_grad():
+            self.out_move.bias[D:] = config.init_log_var
+            self.out_message.bias[K + K * D :] = 4.0  # a vague message: q starts as dead reckoning
 
     def set_variance_clamp(self, on: bool) -> None:
         self.clamp_on.fill_(1.0 if on and self.config.clamp_guide else 0.0)
@@ -122,10 +142,52 @@ class DelipGuide(nn.Module):
     def step_distribution(self, pre_t: torch.Tensor, s_prev: torch.Tensor, start: bool = False) -> MixtureOfDiagNormals:
         """``q(s_t | ...)`` from the step's pre-activation ``[B, H]`` and ``s_{t-1} [B, D]`` (``s_0`` and
         ``start=True`` at ``t = 1``)."""
+        if self.config.combiner == "smoother":
+            return self._smoother_step(torch.tanh(pre_t), s_prev, start)
         if self.config.combiner == "full":
             pre_t = pre_t + self.in_state(s_prev)
         delta, scales, logits = self._mixture_params(torch.tanh(pre_t), start=start)
         return MixtureOfDiagNormals(s_prev.unsqueeze(-2) + delta, scales, logits)
+
+    def message(self, hid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Smoother combiner: what the step and the rest of the episode say about ``s_t``, as a
+        mixture ``(logits [..., K], means [..., K, D], variances [..., K, D])`` from ``hid [..., H]``."""
+        K, D = self.config.n_components, self.latent_dim
+        out = self.out_message(hid)
+        lead = out.shape[:-1]
+        means = self.config.init_start_spread * out[..., K : K + K * D].reshape(lead + (K, D))
+        log_v = out[..., K + K * D :].reshape(lead + (K, D)).clamp(self.model_config.min_log_var, self.model_config.max_log_var + 4)
+        return out[..., :K], means, torch.exp(log_v)
+
+    def _smoother_step(self, hid: torch.Tensor, s_prev: torch.Tensor, start: bool) -> MixtureOfDiagNormals:
+        """``q(s_t | s_{t-1})`` as the move ``N(s_{t-1} + delta, sigma)`` (``N(s_0, sigma_0)`` at ``t = 1``)
+        times the backward message: per component the precision-weighted product, weighted by how
+        well the move agrees with it. The exact conditional has this form for a Gaussian message."""
+        D = self.latent_dim
+        if start:
+            pred = self.s0.expand_as(s_prev)
+            sigma = torch.exp(self.start_log_scale).expand_as(s_prev)
+        else:
+            move = self.out_move(hid)
+            pred = s_prev + move[..., :D]
+            sigma = clamped_scale(move[..., D:], self.clamp_on, self.model_config, transition=True)
+        logits, m, v = self.message(hid)
+        pred, s2 = pred.unsqueeze(-2), (sigma**2).unsqueeze(-2)
+        gain = s2 / (s2 + v)
+        agree = -0.5 * ((pred - m) ** 2 / (s2 + v) + torch.log(s2 + v)).sum(-1)
+        return MixtureOfDiagNormals(pred + gain * (m - pred), torch.sqrt(s2 * (1 - gain)), torch.log_softmax(logits, -1) + agree)
+
+    def message_cross_entropy(self, observations, actions, rewards, points: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """Smoother combiner: ``-sum_j weights[b, t, j] log message_t(points[b, t, j])`` ``[B, T]``, the
+        message's fit (first coordinate) to a target message given as weighted points, e.g. draws
+        from an exact grid smoother's (``points [B, T, S]``) or its whole grid (``points [G]``)."""
+        hid = torch.tanh(self._pre_activations(observations, actions, rewards))
+        logits, m, v = self.message(hid)
+        m0, v0 = m[..., 0, None], v[..., 0, None]  # [B, T, K, 1]
+        x = points.to(m.dtype).unsqueeze(-2) if points.dim() > 1 else points.to(m.dtype)
+        log_pdf = -0.5 * ((x - m0) ** 2 / v0 + torch.log(2 * math.pi * v0))  # [B, T, K, S]
+        mix = torch.logsumexp(torch.log_softmax(logits, -1)[..., None] + log_pdf, dim=-2)
+        return -(weights * mix).sum(-1)
 
     def _residual_trajectory(self, pre: torch.Tensor, sample: bool = True):
         """Residual combiner, all steps at once: states ``[B, T, D]``, ``log q`` per step ``[B, T]``
@@ -183,6 +245,9 @@ class DelipGuide(nn.Module):
         prev = torch.cat([self.s0.expand(B, 1, -1), states[:, :-1]], dim=1)
         if self.config.combiner == "residual":
             return self._increments(pre).log_prob(states - prev).sum(-1)
+        if self.config.combiner == "smoother":  # every step at once: the previous states are given
+            first = self.step_distribution(pre[:, 0], prev[:, 0], start=True).log_prob(states[:, 0])
+            return first + self.step_distribution(pre[:, 1:], prev[:, 1:]).log_prob(states[:, 1:]).sum(-1)
         return sum(self.step_distribution(pre[:, t], prev[:, t], start=t == 0).log_prob(states[:, t]) for t in range(T))
 
     @torch.no_grad()

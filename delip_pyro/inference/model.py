@@ -34,7 +34,9 @@ class ModelConfig:
     # 1: the grid-EM start (InitConfig) is a 1-D position, and the diagnostic can then align the
     # model's exact posterior. From a random start D = 2 had done better (docs/findings.md#what-the-random-start-learns)
     latent_dim: int = 1
-    transition: Literal["linear", "gated"] = "linear"  # the paper's is linear; gated = DMM's
+    # the paper's is linear; bounded: linear with its mean held in a learned box (a world with walls,
+    # docs/findings.md#why-a-bounded-transition); gated = DMM's
+    transition: Literal["linear", "bounded", "gated"] = "bounded"
     transition_hidden: int = 100  # gated transition only
     hidden_dim: int = 100  # observation and reward MLPs: 3 linear layers, ReLU
     clamp_log_var: float = -3.0  # the paper's clamp value
@@ -68,8 +70,8 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if not (isinstance(self.latent_dim, int) and self.latent_dim >= 1):
             raise ValueError(f"latent_dim must be a positive integer, got {self.latent_dim!r}")
-        if self.transition not in ("linear", "gated"):
-            raise ValueError(f"transition must be 'linear' or 'gated', got {self.transition!r}")
+        if self.transition not in ("linear", "bounded", "gated"):
+            raise ValueError(f"transition must be 'linear', 'bounded' or 'gated', got {self.transition!r}")
         if self.clamp_mode not in ("fix", "floor"):
             raise ValueError(f"clamp_mode must be 'fix' or 'floor', got {self.clamp_mode!r}")
         if not self.min_log_var < self.max_log_var:
@@ -115,15 +117,22 @@ def _mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
 class LinearTransition(nn.Module):
     """``s' ~ N(A s + b[a], exp(log_var[a]))``: affine in the state and the one-hot action."""
 
-    def __init__(self, latent_dim: int, n_actions: int, init_action_offset: float):
+    def __init__(self, latent_dim: int, n_actions: int, init_action_offset: float, bounded: bool = False, init_bound: float = 20.0):
         super().__init__()
         self.A = nn.Parameter(torch.eye(latent_dim))
         self.offset = nn.Parameter(init_action_offset * torch.randn(n_actions, latent_dim))
         self.log_var = nn.Parameter(torch.full((n_actions, latent_dim), -3.0))
+        self.bounded = bounded
+        if bounded:  # the mean is held in [low, high]: a move into a wall leaves the state there
+            self.low = nn.Parameter(torch.full((latent_dim,), -init_bound))
+            self.high = nn.Parameter(torch.full((latent_dim,), init_bound))
 
     def forward(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``s [n, D]``, ``a [n]`` long -> ``(loc [n, D], log_var [n, D])``."""
-        return s @ self.A.T + self.offset[a], self.log_var[a]
+        loc = s @ self.A.T + self.offset[a]
+        if self.bounded:
+            loc = torch.minimum(torch.maximum(loc, self.low), self.high)
+        return loc, self.log_var[a]
 
 
 class GatedTransition(nn.Module):
@@ -163,8 +172,8 @@ class DelipModel(nn.Module):
         if not config.learn_prior:
             self.prior_loc.requires_grad_(False)
             self.prior_log_var.requires_grad_(False)
-        if config.transition == "linear":
-            self.transition = LinearTransition(D, config.n_actions, config.init_action_offset)
+        if config.transition in ("linear", "bounded"):
+            self.transition = LinearTransition(D, config.n_actions, config.init_action_offset, bounded=config.transition == "bounded")
         else:
             self.transition = GatedTransition(D, config.n_actions, config.transition_hidden)
         self.observation = _mlp(D, config.hidden_dim, 2 * config.obs_dim)

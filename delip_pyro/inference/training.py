@@ -27,6 +27,7 @@ from ..errors import TrainingError
 from ..io import run_metadata
 from .guide import GuideConfig
 from .init.grid_em import GridEMConfig
+from .init.exact_guide import exact_log_likelihood
 from .init.start import InitConfig, InitializationError, initialize_from_grid_em
 from .loading import CHECKPOINT_KIND, build
 from .model import ModelConfig
@@ -35,6 +36,10 @@ from .objectives import elbo_svi, evaluate_elbo, ramp, sleep_term, wake_sleep_sv
 
 class NonFiniteLossError(TrainingError):
     """The loss or a parameter became NaN or infinite; the last good checkpoint is kept."""
+
+
+class DivergenceError(TrainingError):
+    """The held-out ELBO kept falling while the model's exact likelihood fell; the last good checkpoint is kept."""
 
 
 @dataclass(frozen=True)
@@ -46,10 +51,11 @@ class TrainConfig:
 
     mode: Literal["full", "pretrain", "rewards-only"] = "full"
     max_epochs: int = 10000
-    # stop at the first epoch end with at least this many SVI steps; 0: none. The default bounds a
-    # run: about 12 minutes on 8,000 episodes (the grid-EM start's 3 minutes, then 0.11 s per step,
-    # on one core). `delip train` drops it when --max-epochs or --time-budget-s is given
-    max_steps: int = 5000
+    # stop at the first epoch end with at least this many SVI steps; 0: none. The default bounds a run
+    # and ends joint SVI after the grid-EM start while it still refines the model: about 6 epochs of
+    # 8,000 episodes, after which the position's R^2 falls (docs/findings.md#does-joint-svi-keep-the-model).
+    # `delip train` drops it when --max-epochs or --time-budget-s is given
+    max_steps: int = 400
     time_budget_s: float = 0.0  # wall-clock budget in seconds (a safety net: it makes results load-dependent); 0: none
     batch_size: int = 100
     n_bins: int = 5  # balanced mini-batches over return bins (the paper's sampler)
@@ -59,19 +65,24 @@ class TrainConfig:
     clip_norm: float = 10.0  # ClippedAdam's gradient-norm clip; 0: plain Adam, no clipping
     lr_decay: float = 1.0  # ClippedAdam's per-step learning-rate decay
     weight_decay: float = 0.0
-    clamp_epochs: int = 1000  # epochs with every log-variance clamped (see ModelConfig.clamp_mode)
+    # epochs with every log-variance clamped (see ModelConfig.clamp_mode). None: by the start, as
+    # resolve_schedule says (the paper's 1,000 after a random start; none after a grid-em one)
+    clamp_epochs: int | None = None
+    # epochs with the transition's (and the guide's steps') variance clamped. None: by the start (as
+    # clamp_epochs after a random start; the whole run after a grid-em one:
+    # docs/findings.md#does-joint-svi-keep-the-model)
+    transition_clamp_epochs: int | None = None
     # epochs at the start with the transition held at its initial values, so the observation and
     # reward maps form around a latent that already moves with the actions ("map first"; needs
     # nonzero ModelConfig.init_action_offset). 0: off. Measured (docs/findings.md#what-the-random-start-learns):
     # with it the transition found left/right opposite with steps near the position's scale
     freeze_transition_epochs: int = 10
-    # epochs at the start with the whole model held, only the guide learning. None: every epoch after a
-    # grid-em start (InitConfig), none after a random one. Measured (docs/findings.md#why-is-the-model-held):
-    # joint SVI after the grid-em start raised the held-out ELBO while the model's exact log-likelihood fell
-    # from 1.72 to 0.79 nats per step and its 4 doors went; the ELBO's model gradient reads the
-    # guide's states, and the guide (R^2 0.5-0.6 of position) is the weaker part
+    # epochs at the start with the whole model held, only the guide learning. None: none (joint
+    # training from the first epoch; docs/findings.md#does-joint-svi-keep-the-model)
     freeze_model_epochs: int | None = None
-    annealing_epochs: int = 20  # KL annealing: latent sites scaled from min_annealing to 1; 0: off
+    # KL annealing: latent sites scaled from min_annealing to 1; 0: off. None: by the start (20 after a
+    # random start; none after a grid-em one, whose guide already matches the model's posterior)
+    annealing_epochs: int | None = None
     min_annealing: float = 0.1
     # deterministic annealing: the observation and reward sites scaled from temper_start to 1 over
     # the first temper_epochs (a flatter posterior while the maps form, against early commitment
@@ -82,6 +93,9 @@ class TrainConfig:
     eval_episodes: int = 200  # held-out episodes scored each epoch (at most)
     patience: int = 100  # stop when the held-out ELBO has not improved for this many epochs; 0: never
     min_improvement: float = 1e-4  # nats per step, for patience
+    # stop when the held-out ELBO has fallen this many epochs in a row and (1-D latents) the model's exact
+    # held-out log-likelihood is below the last checkpoint's; checkpoints wait while it falls. 0: never
+    divergence_epochs: int = 5
     checkpoint_every: int = 10
     elbo: Literal["trace", "jit"] = "trace"
     # how the guide learns: "elbo" = the ELBO's own guide gradient (the paper's); "sleep" = the sleep
@@ -109,9 +123,10 @@ class TrainConfig:
         for name in ("max_epochs", "batch_size", "n_bins", "checkpoint_every", "num_threads", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.freeze_model_epochs is not None and self.freeze_model_epochs < 0:
-            raise ValueError(f"freeze_model_epochs must be >= 0 or None, got {self.freeze_model_epochs}")
-        for name in ("max_steps", "clamp_epochs", "freeze_transition_epochs", "temper_epochs", "annealing_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+        for name in ("freeze_model_epochs", "clamp_epochs", "transition_clamp_epochs", "annealing_epochs"):
+            if getattr(self, name) is not None and getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 or None (by the start), got {getattr(self, name)}")
+        for name in ("max_steps", "divergence_epochs", "freeze_transition_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.temper_start <= 1:
@@ -135,6 +150,47 @@ class TrainConfig:
             limits.append(f"{self.patience} epochs without a better held-out ELBO")
         rule = limits[0] if len(limits) == 1 else f"{', '.join(limits[:-1])} or {limits[-1]}, whichever comes first"
         return f"training stops at {rule} (override with --max-epochs / --max-steps / --time-budget-s)"
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """A run's resolved schedule: until which epoch (exclusive) each part is held or clamped."""
+
+    model_held_until: int
+    transition_held_until: int
+    clamp_until: int
+    transition_clamp_until: int
+    annealing_epochs: int
+
+    def describe(self) -> str:
+        """One line for the training log: which parts train, and which variances are clamped, when."""
+        def span(n):
+            return "none" if n <= 0 else f"epochs 1-{n}"
+
+        return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; "
+                f"variances clamped: {span(self.clamp_until)}; transition's variance clamped: {span(self.transition_clamp_until)}; "
+                f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
+    """The settings left to the start (None) made concrete: after a grid-em start, joint training with
+    the variances free but the transition's, no annealing; after a random one, the paper's clamp."""
+    grid = init_method == "grid-em"
+
+    def pick(value, after_grid, after_random):
+        return value if value is not None else (after_grid if grid else after_random)
+
+    clamp = pick(config.clamp_epochs, 0, 1000)
+    return Schedule(
+        model_held_until=pick(config.freeze_model_epochs, 0, 0),
+        transition_held_until=max(pick(config.freeze_model_epochs, 0, 0), config.freeze_transition_epochs),
+        clamp_until=clamp,
+        transition_clamp_until=pick(config.transition_clamp_epochs, config.max_epochs, clamp),
+        annealing_epochs=pick(config.annealing_epochs, 0, 20),
+    )
 
 
 def _check_finite_data(obs, act, rew) -> None:
@@ -182,7 +238,7 @@ class Trainer:
         self.optim = self._make_optim()
         self._reset_progress()
         if resumed is None and self.init_config.method == "grid-em":
-            self._initialize()
+            self._initialize_and_score()
         pyro.clear_param_store()
         if resumed is not None:
             self._restore(resumed)
@@ -235,14 +291,12 @@ class Trainer:
         self.init_config, self.grid_config = init_config or InitConfig(), grid_config or GridEMConfig()
         if self.config.mode == "rewards-only":  # the pretrained model is the start
             self.init_config = InitConfig(method="random")
-        self.freeze_model_epochs = self.config.freeze_model_epochs
-        if self.freeze_model_epochs is None:
-            self.freeze_model_epochs = math.inf if self.init_config.method == "grid-em" else 0
+        self.schedule = resolve_schedule(self.config, self.init_config.method)
 
     def _saved_start(self, resumed: dict) -> tuple[InitConfig, GridEMConfig]:
         """The start's settings stored in a checkpoint (older checkpoints: the random start)."""
         try:
-            init_config = InitConfig(**resumed.get("init_config", {"method": "random"}))
+            init_config = InitConfig.from_saved(resumed.get("init_config", {"method": "random"}))
             grid_config = GridEMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in resumed.get("grid_config", {}).items()})
         except TypeError as e:
             raise TrainingError(f"{self.out}: its start's settings do not fit this version ({e}); retrain it") from None
@@ -292,11 +346,18 @@ class Trainer:
         self.elapsed_s = 0.0
         self.stop_reason = None
         self.init_report = None
+        self.falling_epochs = 0
+        self.saved_exact = None  # the exact held-out log-likelihood at the last checkpoint (1-D latents)
 
     # ---- pieces -----------------------------------------------------------------------------
     def _svi_seconds(self) -> float:
         """Seconds spent in SVI (the elapsed time less the start's)."""
         return self.elapsed_s - ((self.init_report or {}).get("seconds_total") or 0.0)
+
+    def _initialize_and_score(self) -> None:
+        """The grid-EM start, then its exact held-out log-likelihood (1-D), which training should not lower."""
+        self._initialize()
+        self.init_report["exact_heldout_per_step"] = self._exact_heldout()
 
     def _initialize(self) -> None:
         """The grid-EM start (:mod:`delip_pyro.inference.init.start`); its time counts against the budget."""
@@ -356,7 +417,7 @@ class Trainer:
 
     def _annealing(self, epoch: int) -> float:
         """The KL-annealing factor of ``epoch`` (the latent sites' scale)."""
-        return ramp(epoch, self.config.min_annealing, self.config.annealing_epochs)
+        return ramp(epoch, self.config.min_annealing, self.schedule.annealing_epochs)
 
     def _temper(self, epoch: int) -> float:
         """The deterministic-annealing factor of ``epoch`` (the likelihood sites' scale)."""
@@ -365,25 +426,29 @@ class Trainer:
         return ramp(epoch, self.config.temper_start, self.config.temper_epochs)
 
     def _set_clamp(self, epoch: int) -> None:
-        """The early variance clamp on for the first ``clamp_epochs`` (Rewards-Only: the reward net's only)."""
-        on = epoch < self.config.clamp_epochs
+        """The variance clamps of ``epoch`` by the schedule: every part's, then the transition's and the
+        guide steps' (Rewards-Only: the reward net's only)."""
+        on = epoch < self.schedule.clamp_until
         if self.config.mode == "rewards-only":
             self.model.set_variance_clamp(on, parts=("reward",))
         else:
             self.model.set_variance_clamp(on)
-            self.guide.set_variance_clamp(on)
+            transition_on = epoch < self.schedule.transition_clamp_until
+            if self.model.config.clamp_transition:
+                self.model.set_variance_clamp(transition_on, parts=("transition",))
+            self.guide.set_variance_clamp(transition_on)
 
     def _set_frozen(self, epoch: int) -> None:
         """Hold the model (``freeze_model_epochs``) or its transition (``freeze_transition_epochs``)
         at the start; a prior that is not learned stays fixed throughout."""
         if self.config.mode == "rewards-only":
             return
-        model_on = epoch >= self.freeze_model_epochs
+        model_on = epoch >= self.schedule.model_held_until
         for name, p in self.model.named_parameters():
             if name.startswith("prior_"):
                 p.requires_grad_(model_on and self.model_config.learn_prior)
             elif name.startswith("transition."):
-                p.requires_grad_(model_on and epoch >= self.config.freeze_transition_epochs)
+                p.requires_grad_(epoch >= self.schedule.transition_held_until)
             else:
                 p.requires_grad_(model_on)
 
@@ -415,16 +480,21 @@ class Trainer:
             "init_config": self.init_config.to_dict(),
             "grid_config": self.grid_config.to_dict(),
             "init_report": self.init_report,
+            "schedule": self.schedule.to_dict(),
+            "falling_epochs": self.falling_epochs,
+            "saved_exact": self.saved_exact,
             "data": {k: self.train_data.metadata.get(k) for k in ("seed", "policy", "env")}
             | {"episodes": self.train_data.n_episodes + self.heldout_data.n_episodes},
             "metadata": run_metadata(self.seed, self.config.to_dict(), model=self.model_config.to_dict(), guide=self.guide_config.to_dict(),
-                                     init=self.init_config.to_dict(), grid=self.grid_config.to_dict()),
+                                     init=self.init_config.to_dict(), grid=self.grid_config.to_dict(), schedule=self.schedule.describe()),
         }
 
     def save(self) -> None:
         """Write the checkpoint atomically, unless a parameter is not finite (the last good one is kept)."""
         if not self._params_finite():
             raise NonFiniteLossError(f"parameters are not finite at epoch {self.epoch}; {self.out} was not overwritten")
+        if self.config.divergence_epochs:
+            self.saved_exact = self._exact_heldout()
         save_checkpoint(self.out, CHECKPOINT_KIND, self.state())
 
     def _restore(self, ck: dict) -> None:
@@ -438,6 +508,7 @@ class Trainer:
         self.elapsed_s = ck["elapsed_s"]
         self.sampler.load_state_dict(ck["sampler"])
         self.init_report = ck.get("init_report")
+        self.falling_epochs, self.saved_exact = ck.get("falling_epochs", 0), ck.get("saved_exact")
         restore_rng_state(ck["rng"])
 
     def _log(self, row: dict, fresh: bool) -> None:
@@ -466,8 +537,9 @@ class Trainer:
                 self._record(row, fresh_log)
                 fresh_log = False
                 self._update_bar(bar, row)
+                self._check_divergence()
                 self.stop_reason = self._stop_reason()
-                if self.stop_reason or self.epoch % self.config.checkpoint_every == 0:
+                if self.stop_reason or (self.epoch % self.config.checkpoint_every == 0 and not self.falling_epochs):
                     self.save()
                 if self.stop_reason:
                     break
@@ -478,6 +550,28 @@ class Trainer:
             if bar is not None:
                 bar.close()
         return self._summary()
+
+    def _exact_heldout(self) -> float | None:
+        """The model's exact log-likelihood per step on the episodes scored each epoch (1-D latents; else None)."""
+        if self.model.latent_dim != 1 or self.config.mode == "rewards-only":
+            return None
+        obs, act, rew = data_tensors(self.eval_data, self.device, with_rewards=self.use_rewards)
+        return exact_log_likelihood(self.model, obs, act, rew)
+
+    def _check_divergence(self) -> None:
+        """Stop with the last good checkpoint kept if the held-out ELBO has fallen ``divergence_epochs``
+        epochs in a row and the exact likelihood is below the last checkpoint's."""
+        n = self.config.divergence_epochs
+        if not n or self.falling_epochs < n:
+            return
+        exact = self._exact_heldout()
+        if exact is not None and self.saved_exact is not None and exact >= self.saved_exact:
+            return
+        change = "" if exact is None else f" while the model's exact held-out log-likelihood fell from {self.saved_exact:.3f} to {exact:.3f} nats per step"
+        raise DivergenceError(
+            f"training diverged: the held-out ELBO fell {self.falling_epochs} epochs in a row (to {self.history[-1]['heldout_elbo_per_step']:.3f}){change}; "
+            f"stopped at epoch {self.epoch}, and the last good checkpoint {self.out} was kept: --resume continues from it (perhaps with a lower --lr)"
+        )
 
     def _train_epoch(self, t_start: float) -> dict:
         """One pass over the sampler's batches, then the held-out ELBO: the epoch's log row."""
@@ -499,6 +593,8 @@ class Trainer:
         self.elapsed_s = time.perf_counter() - t_start
         if not math.isfinite(held):
             raise NonFiniteLossError(f"the held-out ELBO became {held} at epoch {self.epoch}; the last good checkpoint {self.out} was kept")
+        previous = self.history[-1]["heldout_elbo_per_step"] if self.history else -math.inf
+        self.falling_epochs = self.falling_epochs + 1 if held < previous else 0
         if held > self.best_heldout + c.min_improvement:
             self.best_heldout, self.stale_epochs = held, 0
         else:
@@ -508,7 +604,9 @@ class Trainer:
             "step": self.step,
             "train_elbo_per_step": train_elbo,
             "heldout_elbo_per_step": held,
-            "clamped": self.epoch - 1 < c.clamp_epochs,
+            "clamped": self.epoch - 1 < self.schedule.clamp_until,
+            "transition_clamped": self.epoch - 1 < self.schedule.transition_clamp_until,
+            "model_trained": self.epoch - 1 >= self.schedule.model_held_until,
             "annealing": float(ann),
             "likelihood_scale": float(temper),
             "elapsed_s": round(self.elapsed_s, 2),
@@ -578,6 +676,7 @@ class Trainer:
             "steps": self.step,
             "stop_reason": self.stop_reason,
             "heldout_elbo_per_step": self.history[-1]["heldout_elbo_per_step"] if self.history else None,
+            "exact_heldout_per_step": self._exact_heldout(),  # on the episodes scored each epoch, as the start's
             "elapsed_s": self.elapsed_s,
             "seconds_per_step": self._svi_seconds() / max(1, self.step),
             "checkpoint": str(self.out),

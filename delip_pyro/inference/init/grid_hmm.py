@@ -33,14 +33,16 @@ def move_matrices(grid: torch.Tensor, moves, scale: float, clip: float | None = 
 
 
 def model_on_grid(model, grid: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """A 1-D state-space model (``prior_params``, ``transition_params``, ``observation_params``,
-    ``reward_params`` and ``n_actions``, as :class:`~delip_pyro.inference.model.DelipModel`) as an HMM on ``grid [G]``:
+    """A state-space model (``prior_params``, ``transition_params``, ``observation_params``,
+    ``reward_params`` and ``n_actions``, as :class:`~delip_pyro.inference.model.DelipModel`) as an HMM on ``grid [G]``
+    along its first latent coordinate (exact for a 1-D latent; further coordinates are held at the prior's mean):
     ``(log_p0 [G], P [A, G, G], log_e [B, T, G])`` for ``obs [B, T, K]``, ``act [B, T]``, ``rew [B, T]``
     or None, in ``grid``'s dtype; differentiable in the model's parameters."""
     G, A = len(grid), model.n_actions
     loc0, scale0 = model.prior_params()
-    g = grid[:, None].to(loc0.dtype)
-    log_p0 = torch.log_softmax(torch.distributions.Normal(loc0.to(grid.dtype), scale0.to(grid.dtype)).log_prob(grid), 0)
+    g = loc0.detach().expand(G, -1).clone()
+    g[:, 0] = grid.to(loc0.dtype)
+    log_p0 = torch.log_softmax(torch.distributions.Normal(loc0[0].to(grid.dtype), scale0[0].to(grid.dtype)).log_prob(grid), 0)
     moves = [model.transition_params(g, torch.full((G,), a, dtype=torch.long)) for a in range(A)]
     loc = torch.stack([m[0][:, 0] for m in moves]).to(grid.dtype)  # [A, G]
     P = gaussian_moves(grid, loc, resolvable_scale(grid, torch.stack([m[1][:, 0] for m in moves]).to(grid.dtype)))
@@ -107,3 +109,37 @@ def smooth(log_p0: torch.Tensor, P: torch.Tensor, log_e: torch.Tensor, act: torc
         g = alpha[:, t] * beta
         gamma[:, t] = g / g.sum(-1, keepdim=True).clamp_min(1e-300)
     return total, gamma
+
+
+@torch.no_grad()
+def backward_messages(P: torch.Tensor, log_e: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """``p(o_{t:T}, r_{t:T} | s_t, a)`` as a function of ``s_t``, normalised over the grid: what the step
+    and the rest of the episode say about ``s_t`` ``[B, T, G]`` (the arguments of :func:`forward`).
+    Times the one-step prediction ``p(s_t | o_{<t})`` it is the smoothing posterior."""
+    B, T, G = log_e.shape
+    A = P.shape[0]
+    P = _flush(P)
+    e = _flush(torch.exp(log_e - log_e.max(-1, keepdim=True).values))
+    P_back = P.permute(2, 0, 1).reshape(G, A * G)  # [j, (a, i)] = P[a, i, j]
+    out = torch.empty_like(e)
+    beta = torch.ones(B, G, dtype=e.dtype)
+    for t in range(T - 1, -1, -1):
+        msg = e[:, t] * beta
+        out[:, t] = msg = msg / msg.sum(-1, keepdim=True).clamp_min(1e-300)
+        if t > 0:
+            beta = (msg @ P_back).view(B, A, G).gather(1, act[:, t - 1].view(-1, 1, 1).expand(B, 1, G))[:, 0]
+            beta = _flush(beta / beta.sum(-1, keepdim=True).clamp_min(1e-300))
+    return out
+
+
+@torch.no_grad()
+def sample_paths(alpha: torch.Tensor, P: torch.Tensor, act: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Grid paths drawn from the joint smoothing posterior by backward sampling: filtering
+    distributions ``alpha [B, T, G]`` (from :func:`forward`), moves ``P [A, G, G]`` -> cell indices ``[B, T]``."""
+    B, T, G = alpha.shape
+    idx = torch.empty(B, T, dtype=torch.long)
+    idx[:, -1] = torch.multinomial(alpha[:, -1] + 1e-30, 1, generator=generator)[:, 0]
+    for t in range(T - 2, -1, -1):
+        w = alpha[:, t] * P[act[:, t], :, idx[:, t + 1]]  # p(s_t | o_{<=t}) p(s_{t+1} | s_t, a_t)
+        idx[:, t] = torch.multinomial(w + 1e-30, 1, generator=generator)[:, 0]
+    return idx

@@ -4,10 +4,10 @@ SVI from a random start lands in the "missing door" optimum on most seeds, and s
 grid from a flat start: the optimum is the likelihood's, not the guide's (docs/findings.md#why-the-grid-em-start). EM
 on a grid whose maps are rebuilt once from the landmark signals (:mod:`.grid_em`) finds
 the world. This module carries such a fit into the model: the latent's first coordinate is the
-grid's position, the linear transition moves it by the learned shifts, the observation and reward
-nets are regressed on the per-cell maps, and the guide learns by the sleep phase against that model
-(:func:`~delip_pyro.inference.objectives.fit_guide`). SVI then trains the guide with the model held
-(docs/findings.md#why-is-the-model-held).
+grid's position, the (bounded) linear transition moves it by the learned shifts and stops at the
+grid's edges, the observation and reward nets are regressed on the per-cell maps, and the guide
+is fitted to that model's exact posterior on the training episodes (:mod:`.exact_guide`). SVI then
+trains model and guide together (docs/findings.md#does-joint-svi-keep-the-model).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from torch.nn import functional as F
 from ...diagnostics.regions import on_centres
 from ..model import DelipModel
 from ..objectives import fit_guide
+from .exact_guide import GridPosterior, fit_guide_to_posterior
 from .grid_em import GridEMConfig, GridFit, fit_grid_em
 
 
@@ -41,24 +42,42 @@ class InitConfig:
     regress_steps: int = 3000  # Adam steps fitting the observation and reward nets to the maps
     regress_lr: float = 3e-3
     regress_margin: float = 5.0  # the nets also learn the maps' edge values this far beyond the grid
-    sleep_steps: int = 1500  # guide steps by the sleep phase against the initialised model
-    sleep_lr: float = 3e-3
+    # how the guide starts: "exact" fits it to the initialised model's exact grid posterior on the
+    # training episodes (docs/findings.md#does-the-guide-localise); "sleep" by the sleep phase
+    guide_start: Literal["exact", "sleep"] = "exact"
+    guide_steps: int = 1500  # steps of the guide's start (either kind)
+    guide_lr: float = 3e-3
     batch_size: int = 100
+    exact_points: int = 241  # grid points of the exact posterior
+    exact_draws: int = 16  # draws from each step's exact backward message per guide step
 
     def __post_init__(self) -> None:
         if self.method not in ("random", "grid-em"):
             raise InitializationError(f"init method must be 'random' or 'grid-em', got {self.method!r}")
+        if self.guide_start not in ("exact", "sleep"):
+            raise InitializationError(f"init guide_start must be 'exact' or 'sleep', got {self.guide_start!r}")
+        if self.exact_points < 8 or self.exact_draws < 1:
+            raise InitializationError(f"init exact_points must be >= 8 and exact_draws >= 1, got {self.exact_points} and {self.exact_draws}")
         for name in ("episodes", "regress_steps", "batch_size"):
             if getattr(self, name) < 1:
                 raise InitializationError(f"init {name} must be >= 1, got {getattr(self, name)}")
-        if self.sleep_steps < 0 or self.regress_margin < 0:
-            raise InitializationError("init sleep_steps and regress_margin must be >= 0")
-        for name in ("regress_lr", "sleep_lr"):
+        if self.guide_steps < 0 or self.regress_margin < 0:
+            raise InitializationError("init guide_steps and regress_margin must be >= 0")
+        for name in ("regress_lr", "guide_lr"):
             if not getattr(self, name) > 0:
                 raise InitializationError(f"init {name} must be > 0, got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_saved(cls, d: dict) -> "InitConfig":
+        """The start a checkpoint was made with; older ones named the guide's steps after the sleep phase, their only kind."""
+        d = dict(d)
+        if "sleep_steps" in d:
+            d.setdefault("guide_start", "sleep")
+            d["guide_steps"], d["guide_lr"] = d.pop("sleep_steps"), d.pop("sleep_lr", 3e-3)
+        return cls(**d)
 
 
 def _interp(grid: torch.Tensor, values: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -111,16 +130,19 @@ def regress_maps(model: DelipModel, fit: GridFit, config: InitConfig, seed: int 
     return {"observation_rmse": o_err, "reward_rmse": r_err}
 
 
-def set_transition(model: DelipModel, moves: tuple[float, ...]) -> None:
+def set_transition(model: DelipModel, moves: tuple[float, ...], bound: float | None = None) -> None:
     """The linear transition as the grid's moves: identity in the state, action ``a`` shifting the
-    first coordinate by ``moves[a]``, the other coordinates not at all."""
-    if model.config.transition != "linear":
-        raise InitializationError(f"the grid-em start needs the linear transition, not {model.config.transition!r}")
+    first coordinate by ``moves[a]``, the other coordinates not at all; a bounded one also takes the
+    grid's edges ``+-bound`` as its walls (the grid EM's moves stop there)."""
+    if model.config.transition not in ("linear", "bounded"):
+        raise InitializationError(f"the grid-em start needs the linear or bounded transition, not {model.config.transition!r}")
     with torch.no_grad():
         tr = model.transition
         tr.A.copy_(torch.eye(model.latent_dim))
         tr.offset.zero_()
         tr.offset[:, 0] = torch.as_tensor(moves, dtype=tr.offset.dtype)
+        if tr.bounded and bound is not None:
+            tr.low[0], tr.high[0] = -bound, bound
 
 
 def initialize_from_grid_em(
@@ -158,19 +180,11 @@ def initialize_from_grid_em(
         except ValueError as e:
             raise InitializationError(f"grid-em start: {e}") from None
     t1 = time.perf_counter()
-    set_transition(model, fit.moves)
+    set_transition(model, fit.moves, grid_config.half_width)
     errors = regress_maps(model, fit, config, seed=seed)
     t2 = time.perf_counter()
     torch.manual_seed(seed)
-    sleep = []
-    if config.sleep_steps:
-        with _bar(progress, config.sleep_steps, "guide (sleep phase)") as bar:
-            def on_step(loss):
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss:.3f}")
-
-            sleep = fit_guide(model, guide, act, config.sleep_steps, config.batch_size, config.sleep_lr,
-                              with_rewards=rewards is not None, on_step=on_step)
+    guide_losses = _start_guide(model, guide, observations, actions, rewards, config, seed, progress)
     t3 = time.perf_counter()
     doors = on_centres(fit.grid.numpy(), fit.o_map[:, 2].numpy()) if fit.o_map.shape[1] > 2 else []
     report = {
@@ -183,14 +197,35 @@ def initialize_from_grid_em(
         "grid_log_likelihood_per_step": fit.final_ll,
         "doors_along_latent": doors,
         **errors,
-        "sleep_loss_first_last": [sleep[0], float(sum(sleep[-50:]) / len(sleep[-50:]))] if sleep else None,
-        "seconds": {"grid_em": round(t1 - t0, 1), "regression": round(t2 - t1, 1), "sleep": round(t3 - t2, 1)},
+        "guide_start": config.guide_start,
+        "guide_loss_first_last": [guide_losses[0], float(sum(guide_losses[-50:]) / len(guide_losses[-50:]))] if guide_losses else None,
+        "seconds": {"grid_em": round(t1 - t0, 1), "regression": round(t2 - t1, 1), "guide": round(t3 - t2, 1)},
     }
     if log:
         source = (fit.landmark_search or {}).get("source", "not used")
         log(f"grid-em start: landmarks {report['landmarks']} ({source}), moves {report['moves']}, doors along the latent {doors}, regression rmse "
             f"{errors['observation_rmse']:.3f}, {report['seconds']}")
     return report
+
+
+def _start_guide(model, guide, observations, actions, rewards, config: InitConfig, seed: int, progress: bool) -> list[float]:
+    """The guide's start against the initialised model (``config.guide_start``), on the first
+    ``config.episodes`` training episodes; returns its loss per step."""
+    if not config.guide_steps:
+        return []
+    n = min(config.episodes, len(actions))
+    with _bar(progress, config.guide_steps, f"guide ({config.guide_start} posterior)") as bar:
+        def on_step(loss):
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.3f}")
+
+        if config.guide_start == "sleep":
+            return fit_guide(model, guide, actions[:n], config.guide_steps, config.batch_size, config.guide_lr,
+                             with_rewards=rewards is not None, on_step=on_step)
+        rew = rewards[:n] if rewards is not None else None
+        posterior = GridPosterior(model, observations[:n], actions[:n], rew, points=config.exact_points)
+        return fit_guide_to_posterior(guide, posterior, observations[:n], actions[:n], rew, config.guide_steps, config.batch_size,
+                                      config.guide_lr, n_points=config.exact_draws, seed=seed, on_step=on_step)
 
 
 def _bar(progress: bool, total: int, desc: str):

@@ -1,0 +1,103 @@
+"""The exact-posterior start of the guide: grid messages and paths, the smoother combiner, the bounded transition."""
+
+import math
+
+import pytest
+import torch
+
+from delip_pyro.data import collect_random, data_tensors
+from delip_pyro.diagnostics.alignment import align
+from delip_pyro.inference.guide import DelipGuide, GuideConfig
+from delip_pyro.inference.init.exact_guide import GridPosterior, exact_log_likelihood, fit_guide_to_posterior, latent_grid
+from delip_pyro.inference.init.grid_hmm import backward_messages, forward, move_matrices, sample_paths, smooth
+from delip_pyro.inference.model import DelipModel, ModelConfig
+from delip_pyro.testing import fit_reference_model
+
+
+def _tiny_hmm(seed=0, B=3, T=7, G=25):
+    gen = torch.Generator().manual_seed(seed)
+    grid = torch.linspace(-3, 3, G, dtype=torch.float64)
+    P = move_matrices(grid, [-0.5, 0.5, 0.0], 0.4)
+    log_e = torch.randn(B, T, G, generator=gen, dtype=torch.float64)
+    act = torch.randint(0, 3, (B, T), generator=gen)
+    log_p0 = torch.log_softmax(-0.5 * grid**2, 0)
+    return grid, log_p0, P, log_e, act
+
+
+def test_backward_messages_times_the_prediction_are_the_smoothing_posteriors():
+    grid, log_p0, P, log_e, act = _tiny_hmm()
+    _, gamma = smooth(log_p0, P, log_e, act)
+    _, alpha = forward(log_p0, P, log_e, act)
+    msg = backward_messages(P, log_e, act)
+    first = torch.exp(log_p0) * msg[:, 0]
+    assert torch.allclose(first / first.sum(-1, keepdim=True), gamma[:, 0], atol=1e-10)
+    for t in range(1, act.shape[1]):
+        pred = torch.einsum("bi,bij->bj", alpha[:, t - 1], P[act[:, t - 1]]) * msg[:, t]
+        assert torch.allclose(pred / pred.sum(-1, keepdim=True), gamma[:, t], atol=1e-10)
+
+
+def test_sampled_paths_follow_the_smoothing_marginals():
+    grid, log_p0, P, log_e, act = _tiny_hmm(B=1)
+    _, gamma = smooth(log_p0, P, log_e, act)
+    _, alpha = forward(log_p0, P, log_e, act)
+    n = 20000
+    cells = sample_paths(alpha.expand(n, -1, -1), P, act.expand(n, -1), torch.Generator().manual_seed(1))
+    freq = torch.stack([torch.bincount(cells[:, t], minlength=len(grid)) for t in range(act.shape[1])]).double() / n
+    assert (freq - gamma[0]).abs().max() < 0.02
+
+
+def test_smoother_combiner_scores_all_steps_at_once_as_step_by_step():
+    torch.manual_seed(0)
+    guide = DelipGuide(2, GuideConfig(combiner="smoother"))
+    obs, act, rew = torch.rand(4, 12, 3), torch.randint(0, 3, (4, 12)), torch.rand(4, 12)
+    states = guide.sample_states(obs, act, rew)
+    pre = guide._pre_activations(obs, act, rew)
+    prev = torch.cat([guide.s0.expand(4, 1, -1), states[:, :-1]], 1)
+    stepwise = sum(guide.step_distribution(pre[:, t], prev[:, t], start=t == 0).log_prob(states[:, t]) for t in range(12))
+    assert torch.allclose(guide.log_prob(states, obs, act, rew), stepwise, atol=1e-4)
+
+
+def test_smoother_step_is_the_product_of_move_and_message():
+    """One component: N(pred, s) times N(m, v) is N((v pred + s^2 m) / (s^2 + v), s^2 v / (s^2 + v))."""
+    guide = DelipGuide(1, GuideConfig(combiner="smoother", n_components=1))
+    with torch.no_grad():
+        guide.out_move.weight.zero_(), guide.out_message.weight.zero_()
+        guide.out_move.bias.copy_(torch.tensor([0.5, math.log(0.04)]))  # delta 0.5, sigma 0.2
+        guide.out_message.bias.copy_(torch.tensor([0.0, 3.0 / guide.config.init_start_spread, math.log(0.09)]))  # m 3, v 0.09
+    d = guide.step_distribution(torch.zeros(1, guide.config.combiner_hidden), torch.tensor([[2.0]]))
+    pred, s2, m, v = 2.5, 0.04, 3.0, 0.09
+    assert d.mean.item() == pytest.approx((v * pred + s2 * m) / (s2 + v), abs=1e-5)
+    assert d.variance.item() == pytest.approx(s2 * v / (s2 + v), abs=1e-5)
+
+
+def test_bounded_transition_holds_the_mean_in_its_box():
+    model = DelipModel(ModelConfig(transition="bounded", init_action_offset=0.0))
+    with torch.no_grad():
+        model.transition.offset[:, 0] = torch.tensor([-1.0, 1.0, 0.0])
+        model.transition.low.fill_(-2.0), model.transition.high.fill_(2.0)
+    loc, _ = model.transition_params(torch.tensor([[1.5], [-1.5], [0.0]]), torch.tensor([1, 0, 1]))
+    assert loc[:, 0].tolist() == [2.0, -2.0, 1.0]
+    with torch.no_grad():
+        model.transition.low.fill_(-30.0), model.transition.high.fill_(35.0)
+    grid = latent_grid(model, 11)  # the exact grid covers the box, beyond the prior's +-4 sd (+-20)
+    assert grid[0] < -30 and grid[-1] > 35
+
+
+def test_exact_start_makes_the_guide_localise_on_a_known_model():
+    """A known-good 1-D model; the smoother guide fitted to its exact posterior places held-out robots."""
+    torch.manual_seed(0)
+    data = collect_random(300, seed=0)
+    model = DelipModel(ModelConfig(latent_dim=1))
+    fit_reference_model(model, data, steps=400)
+    obs, act, rew = data_tensors(data)
+    guide = DelipGuide(1, GuideConfig(combiner="smoother"), model.config)
+    posterior = GridPosterior(model, obs, act, rew, points=161)
+    exact = exact_log_likelihood(model, obs[:50], act[:50], rew[:50], points=161)
+    held = collect_random(100, seed=1)
+    h_obs, h_act, h_rew = data_tensors(held)
+    before = align(guide.sample_states(h_obs, h_act, h_rew, mean=True).numpy(), held.positions).r2
+    losses = fit_guide_to_posterior(guide, posterior, obs, act, rew, steps=150, batch_size=50, lr=1e-2)
+    after = align(guide.sample_states(h_obs, h_act, h_rew, mean=True).numpy(), held.positions).r2
+    assert losses[-1] < losses[0]
+    assert before < 0.5 < 0.8 < after
+    assert math.isfinite(exact) and exact > 0  # the task's signals are sharp: well above a flat model's
