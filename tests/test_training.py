@@ -223,3 +223,36 @@ def test_train_command_prints_the_stopping_rule_first(data, tmp_path, capsys):
     assert first == ("training stops at 4 SVI steps, 10,000 epochs or 100 epochs without a better held-out ELBO, "
                      "whichever comes first (override with --max-epochs / --max-steps / --time-budget-s)")
     assert '"stop_reason": "max_steps (4) reached"' in summary
+
+
+def test_the_schedule_follows_the_start_unless_given():
+    from delip_pyro.inference.training import resolve_schedule
+
+    grid = resolve_schedule(TrainConfig(), "grid-em")
+    assert (grid.model_held_until, grid.clamp_until, grid.transition_clamp_until, grid.annealing_epochs) == (0, 0, 0, 0)
+    rand = resolve_schedule(TrainConfig(), "random")
+    assert (rand.model_held_until, rand.clamp_until, rand.transition_clamp_until, rand.annealing_epochs) == (0, 1000, 1000, 20)
+    given = resolve_schedule(TrainConfig(clamp_epochs=3, transition_clamp_epochs=7, freeze_model_epochs=2, annealing_epochs=5), "grid-em")
+    assert (given.model_held_until, given.clamp_until, given.transition_clamp_until, given.annealing_epochs) == (2, 3, 7, 5)
+    assert given.transition_held_until == max(2, TrainConfig().freeze_transition_epochs)
+    assert "model held: epochs 1-2" in given.describe()
+
+
+def test_a_falling_elbo_with_a_falling_likelihood_stops_and_keeps_the_last_good_checkpoint(tmp_path):
+    from delip_pyro.inference.training import DivergenceError
+
+    data = collect_random(60, seed=0)
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=1, divergence_epochs=2, checkpoint_every=1)
+    tr.run()
+    saved = tr.saved_exact
+    assert saved is not None and (tmp_path / "m.pt").exists()
+    before = (tmp_path / "m.pt").read_bytes()
+    tr.history += [dict(tr.history[-1], heldout_elbo_per_step=-100.0 - k) for k in range(2)]
+    tr.falling_epochs, tr.saved_exact = 2, saved + 100.0  # as if the model had been far better at the checkpoint
+    with pytest.raises(DivergenceError, match="diverged.*last good checkpoint"):
+        tr._check_divergence()
+    assert (tmp_path / "m.pt").read_bytes() == before
+    tr.saved_exact = saved - 100.0  # the exact likelihood rose: a falling ELBO alone is no divergence
+    tr._check_divergence()
+    with pytest.raises(ValueError, match="divergence_epochs"):
+        TrainConfig(divergence_epochs=-1)

@@ -68,8 +68,8 @@ class TrainConfig:
     # epochs with every log-variance clamped (see ModelConfig.clamp_mode). None: by the start, as
     # resolve_schedule says (the paper's 1,000 after a random start; none after a grid-em one)
     clamp_epochs: int | None = None
-    # epochs with the transition's (and the guide's steps') variance clamped. None: by the start (as
-    # clamp_epochs after a random start; the whole run after a grid-em one:
+    # epochs with the transition's (and the guide's steps') variance clamped. None: as clamp_epochs
+    # (held for the whole run after a grid-em start, the position drifted faster:
     # docs/findings.md#does-joint-svi-keep-the-model)
     transition_clamp_epochs: int | None = None
     # epochs at the start with the transition held at its initial values, so the observation and
@@ -177,7 +177,7 @@ class Schedule:
 
 def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
     """The settings left to the start (None) made concrete: after a grid-em start, joint training with
-    the variances free but the transition's, no annealing; after a random one, the paper's clamp."""
+    every variance free and no annealing; after a random one, the paper's clamp and annealing."""
     grid = init_method == "grid-em"
 
     def pick(value, after_grid, after_random):
@@ -188,7 +188,7 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
         model_held_until=pick(config.freeze_model_epochs, 0, 0),
         transition_held_until=max(pick(config.freeze_model_epochs, 0, 0), config.freeze_transition_epochs),
         clamp_until=clamp,
-        transition_clamp_until=pick(config.transition_clamp_epochs, config.max_epochs, clamp),
+        transition_clamp_until=pick(config.transition_clamp_epochs, 0, clamp),
         annealing_epochs=pick(config.annealing_epochs, 0, 20),
     )
 
