@@ -101,3 +101,15 @@ def test_exact_start_makes_the_guide_localise_on_a_known_model():
     assert losses[-1] < losses[0]
     assert before < 0.5 < 0.8 < after
     assert math.isfinite(exact) and exact > 0  # the task's signals are sharp: well above a flat model's
+
+
+def test_the_pyro_guide_scores_its_draws_as_log_prob_does():
+    from pyro import poutine
+
+    torch.manual_seed(1)
+    guide = DelipGuide(1, GuideConfig(combiner="smoother"))
+    obs, act, rew = torch.rand(3, 9, 3), torch.randint(0, 3, (3, 9)), torch.rand(3, 9)
+    tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
+    tr.compute_log_prob()
+    from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-4)

@@ -130,3 +130,27 @@ def test_delip_train_takes_the_start_on_the_command_line(tmp_path, capsys):
     assert "too few steps are placed from both landmarks" in err and "Traceback" not in err
     with pytest.raises(SystemExit):
         cli_main(["train", "--data", str(tmp_path / "d.npz"), "--seed", "0", "--out", str(tmp_path / "m.pt"), "--init-method", "magic"])
+
+
+def test_a_two_dimensional_latent_starts_trains_is_diagnosed_and_plans(data, tmp_path):
+    """D = 2: the grid fit sits in the first coordinate, the guide starts on its exact posterior."""
+    import numpy as np
+
+    from delip_pyro.diagnostics.quality import DiagnosticConfig, evaluate_model
+    from delip_pyro.planning.agents import DELIPAgent
+    from delip_pyro.planning.filtering import FilterConfig
+    from delip_pyro.planning.pomcp import POMCPConfig
+
+    cfg = TrainConfig(batch_size=50, checkpoint_every=1, eval_episodes=20, patience=0, max_epochs=1)
+    tr = Trainer(data, tmp_path / "d2.pt", seed=3, model_config=ModelConfig(latent_dim=2, hidden_dim=32),
+                 guide_config=GuideConfig(combiner_hidden=16), config=cfg, progress=False, init_config=FAST_INIT, grid_config=FAST_GRID)
+    assert tr.init_report["guide_start"] == "exact" and tr.init_report["exact_heldout_per_step"] is None
+    summary = tr.run()
+    assert summary["steps"] > 0 and np.isfinite(summary["heldout_elbo_per_step"])
+    held = collect_random(30, seed=5, n_steps=60)
+    res = evaluate_model(tr.model, tr.guide, held, DiagnosticConfig(states="guide", k_steps=(1,)), seed=0)
+    assert 0.0 <= res["alignment"]["guide_r2_position_on_latent"] <= 1.0 and res["heldout_log_likelihood_per_step"] is None
+    agent = DELIPAgent(tr.model.eval(), POMCPConfig(simulations=30, max_depth=4), FilterConfig(n_particles=40), seed=0)
+    agent.reset(held.observations[0, 0].astype(np.float64), np.random.default_rng(0))
+    a = agent.act()
+    assert 0 <= a < 3 and agent.last_search.visits.sum() > 0

@@ -159,19 +159,25 @@ class DelipGuide(nn.Module):
         log_v = out[..., K + K * D :].reshape(lead + (K, D)).clamp(self.model_config.min_log_var, self.model_config.max_log_var + 4)
         return out[..., :K], means, torch.exp(log_v)
 
-    def _smoother_step(self, hid: torch.Tensor, s_prev: torch.Tensor, start: bool) -> MixtureOfDiagNormals:
+    def _smoother_parts(self, hid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tuple]:
+        """Smoother combiner, what depends on ``hid [..., H]`` alone (every step at once): the move's
+        ``delta [..., D]`` and ``sigma [..., D]``, and the message."""
+        D = self.latent_dim
+        move = self.out_move(hid)
+        sigma = clamped_scale(move[..., D:], self.clamp_on, self.model_config, transition=True)
+        return move[..., :D], sigma, self.message(hid)
+
+    def _smoother_step(self, hid: torch.Tensor, s_prev: torch.Tensor, start: bool, parts: tuple | None = None) -> MixtureOfDiagNormals:
         """``q(s_t | s_{t-1})`` as the move ``N(s_{t-1} + delta, sigma)`` (``N(s_0, sigma_0)`` at ``t = 1``)
         times the backward message: per component the precision-weighted product, weighted by how
-        well the move agrees with it. The exact conditional has this form for a Gaussian message."""
-        D = self.latent_dim
+        well the move agrees with it. The exact conditional has this form for a Gaussian message.
+        ``parts``: :meth:`_smoother_parts` of ``hid``, if already computed."""
+        delta, sigma, (logits, m, v) = parts if parts is not None else self._smoother_parts(hid)
         if start:
             pred = self.s0.expand_as(s_prev)
             sigma = torch.exp(self.start_log_scale).expand_as(s_prev)
         else:
-            move = self.out_move(hid)
-            pred = s_prev + move[..., :D]
-            sigma = clamped_scale(move[..., D:], self.clamp_on, self.model_config, transition=True)
-        logits, m, v = self.message(hid)
+            pred = s_prev + delta
         pred, s2 = pred.unsqueeze(-2), (sigma**2).unsqueeze(-2)
         gain = s2 / (s2 + v)
         agree = -0.5 * ((pred - m) ** 2 / (s2 + v) + torch.log(s2 + v)).sum(-1)
@@ -229,6 +235,14 @@ class DelipGuide(nn.Module):
                     step = _Drawn(inc.locs[:, t], inc.scales[:, t], inc.logits[:, t], s, traj[:, t], log_q[:, t])
                     with poutine.scale(scale=annealing):
                         s = pyro.sample(f"s_{t + 1}", step)
+                    states.append(s)
+            elif self.config.combiner == "smoother":  # the heads for every step at once; the loop only multiplies
+                hid = torch.tanh(pre)
+                delta, sigma, (logits, m, v) = self._smoother_parts(hid)
+                for t in pyro.markov(range(T)):
+                    parts = (delta[:, t], sigma[:, t], (logits[:, t], m[:, t], v[:, t]))
+                    with poutine.scale(scale=annealing):
+                        s = pyro.sample(f"s_{t + 1}", self._smoother_step(hid[:, t], s, t == 0, parts))
                     states.append(s)
             else:
                 for t in pyro.markov(range(T)):

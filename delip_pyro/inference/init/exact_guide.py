@@ -24,7 +24,7 @@ def latent_grid(model, points: int, around: torch.Tensor | None = None, pad: flo
     lo, hi = loc0 - 4 * scale0, loc0 + 4 * scale0
     tr = model.transition
     if getattr(tr, "bounded", False):
-        lo, hi = min(lo, float(tr.low[0])), max(hi, float(tr.high[0]))
+        lo, hi = min(lo, float(tr.low.detach()[0])), max(hi, float(tr.high.detach()[0]))
     if around is not None:
         lo, hi = min(lo, float(around[..., 0].min())), max(hi, float(around[..., 0].max()))
     margin = pad * (hi - lo)
