@@ -96,7 +96,7 @@ def test_exact_start_makes_the_guide_localise_on_a_known_model():
     held = collect_random(100, seed=1)
     h_obs, h_act, h_rew = data_tensors(held)
     before = align(guide.sample_states(h_obs, h_act, h_rew, mean=True).numpy(), held.positions).r2
-    losses = fit_guide_to_posterior(guide, posterior, obs, act, rew, steps=150, batch_size=50, lr=1e-2)
+    losses = fit_guide_to_posterior(guide, posterior, obs, act, rew, steps=400, batch_size=50, lr=1e-2)
     after = align(guide.sample_states(h_obs, h_act, h_rew, mean=True).numpy(), held.positions).r2
     assert losses[-1] < losses[0]
     assert before < 0.5 < 0.8 < after

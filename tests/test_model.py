@@ -158,7 +158,7 @@ def test_simulate_follows_the_transition_and_the_actions():
 
 def test_transition_clamp_value_applies_to_the_transition_and_the_guide_steps_only(batch):
     obs, act, rew = batch
-    model, guide = build(ModelConfig(latent_dim=1, clamp_transition_log_var=-5.0), GuideConfig())
+    model, guide = build(ModelConfig(latent_dim=1, clamp_transition_log_var=-5.0), GuideConfig(combiner="residual"))
     model.set_variance_clamp(True)
     guide.set_variance_clamp(True)
     s, a = torch.zeros(3, 1), torch.tensor([0, 1, 2])

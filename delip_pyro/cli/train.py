@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
-    """The run's TrainConfig. With no limit given, the defaults (a 5,000-step limit among them);
+    """The run's TrainConfig. With no limit given, the defaults (a 400-step limit among them);
     with any, only the given ones and the default epochs (``--max-epochs 10000`` alone is the
     paper's length)."""
     given = {k: getattr(args, k) for k in LIMITS if getattr(args, k) is not None}
