@@ -362,7 +362,10 @@ class Trainer:
     def _initialize(self) -> None:
         """The grid-EM start (:mod:`delip_pyro.inference.init.start`); its time counts against the budget."""
         t0 = time.perf_counter()
-        self._set_clamp(0)  # the guide's sleep phase simulates from the model as epoch 0 will see it
+        # the start's model and guide have every variance at its clamp (the paper's early training):
+        # the guide's start, exact or sleep, was measured so (docs/findings.md#does-the-guide-localise)
+        self.model.set_variance_clamp(True)
+        self.guide.set_variance_clamp(True)
         try:
             self.init_report = initialize_from_grid_em(
                 self.model, self.guide, self.obs, self.act, self.rew, self.init_config, self.grid_config, seed=self.seed, progress=self.progress
