@@ -57,11 +57,20 @@ def fit_guide(
     ``batch_size`` episodes for action sequences drawn from ``actions [N, T]`` and maximises
     ``log q`` of their states. Returns the loss per step (nats per time step); ``on_step(loss)`` is
     called after each."""
-    opt = torch.optim.Adam(guide.parameters(), lr=lr)
+    def loss():
+        act = actions[torch.randint(0, len(actions), (batch_size,))]
+        return sleep_term(model, guide, act, with_rewards).mean() / act.shape[1]
+
+    return minimise(guide.parameters(), loss, steps, lr, on_step)
+
+
+def minimise(params, loss_fn, steps: int, lr: float, on_step=None) -> list[float]:
+    """``steps`` Adam steps on ``params`` against ``loss_fn()`` (a fresh batch each call); the losses,
+    each passed to ``on_step`` as it comes."""
+    opt = torch.optim.Adam(params, lr=lr)
     losses = []
     for _ in range(steps):
-        act = actions[torch.randint(0, len(actions), (batch_size,))]
-        loss = sleep_term(model, guide, act, with_rewards).mean() / act.shape[1]
+        loss = loss_fn()
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -14,6 +14,7 @@ from typing import Callable
 
 import torch
 
+from ..objectives import minimise
 from .grid_hmm import backward_messages, forward, model_on_grid, sample_paths
 
 
@@ -73,25 +74,21 @@ def fit_guide_to_posterior(
     ``log q`` of its paths and (smoother combiner) the messages' fit, per step. Returns the loss
     per step (nats per time step)."""
     gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(guide.parameters(), lr=lr)
-    D, losses = guide.latent_dim, []
-    for _ in range(steps):
+    D = guide.latent_dim
+
+    def loss():
         b = torch.randint(0, len(act), (batch_size,), generator=gen)
         paths, points = posterior.draw(b, n_points, gen)
         r = rew[b] if rew is not None and guide.config.reward_input else None
         # coordinates beyond the first are not on the grid: the guide learns them at the prior's mean, 0
         states = torch.cat([paths, torch.zeros(*paths.shape[:2], D - 1)], -1)
-        loss = -guide.log_prob(states, obs[b], act[b], r).mean() / act.shape[1]
+        total = -guide.log_prob(states, obs[b], act[b], r).mean() / act.shape[1]
         if guide.config.combiner == "smoother":
             weights = torch.full(points.shape, 1.0 / n_points)
-            loss = loss + guide.message_cross_entropy(obs[b], act[b], r, points, weights).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-        if on_step is not None:
-            on_step(losses[-1])
-    return losses
+            total = total + guide.message_cross_entropy(obs[b], act[b], r, points, weights).mean()
+        return total
+
+    return minimise(guide.parameters(), loss, steps, lr, on_step)
 
 
 @torch.no_grad()
