@@ -316,7 +316,9 @@ def main(argv=None) -> int:
 
     oracle = OracleAgent(config, pomcp, filt)
     oracle.planner.search(np.zeros(1), None, np.random.default_rng(0))  # compile outside the timing
+    cpu0 = time.process_time()  # CPU seconds: the shared load disturbs them far less than wall time
     ours = evaluate_agent(oracle, args.episodes, args.seed, config, progress=False)
+    ours_cpu = (time.process_time() - cpu0) / (args.episodes * config.horizon)
     print(f"delip_pyro POMCP, true simulator: {ours['seconds_per_step'] * 1e3:.2f} ms per step, "
           f"mean return {ours['mean_return']:.2f} +- {ours['stderr_return']:.2f}, regret {ours['mean_regret']:.2f}")
     figures = {"ours": ours["seconds_per_step"], "ours_return": ours["mean_return"]}
@@ -343,13 +345,18 @@ def main(argv=None) -> int:
     figures.update(learned_tabulated=learned["seconds_per_step"], learned_return=learned["mean_return"],
                    learned_networks=net_full)
     if not args.skip_pomdp_py:
+        cpu0 = time.process_time()
         peer = run_pomdp_py(args.episodes, args.seed, config, pomcp, args.particles)
+        peer_cpu = (time.process_time() - cpu0) / (args.episodes * config.horizon)
         print(f"pomdp_py POMCP, true simulator: {peer['seconds_per_step'] * 1e3:.1f} ms per step, mean return "
               f"{peer['mean_return']:.2f} +- {peer['stderr_return']:.2f}, regret {peer['mean_regret']:.2f} "
               f"({peer['belief_reseeds']} belief re-seeds)")
         figures.update(pomdp_py=peer["seconds_per_step"], pomdp_py_return=peer["mean_return"])
         figures["speedup_learned_vs_pomdp_py"] = peer["seconds_per_step"] / learned["seconds_per_step"]
         figures["speedup_vs_pomdp_py"] = peer["seconds_per_step"] / ours["seconds_per_step"]
+        figures.update(ours_cpu=ours_cpu, pomdp_py_cpu=peer_cpu, cpu_speedup_vs_pomdp_py=peer_cpu / ours_cpu)
+        print(f"CPU seconds per step (environment included): {ours_cpu * 1e3:.2f} ms against pomdp_py's "
+              f"{peer_cpu * 1e3:.1f} ms; cpu_speedup_vs_pomdp_py: {figures['cpu_speedup_vs_pomdp_py']:.1f}")
         print(f"speedup_learned_vs_pomdp_py: {figures['speedup_learned_vs_pomdp_py']:.1f}")
     # last: the compiled path and pomdp_py above are timed back to back, under the same load
     n_generic = args.episodes if args.generic_episodes is None else args.generic_episodes
