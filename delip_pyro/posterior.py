@@ -11,8 +11,8 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import arviz as az
 import numpy as np
 import torch
 from pyro import poutine
@@ -23,6 +23,9 @@ from .data import TrajectoryDataset, data_tensors
 from .diagnostics.alignment import align
 from .envs import SIGNAL_NAMES
 from .io import atomic_path
+
+if TYPE_CHECKING:  # ArviZ is imported where it is used: the likelihood estimates do not need it
+    import arviz as az
 
 
 def _tensors(data: TrajectoryDataset, episodes):
@@ -82,6 +85,8 @@ def posterior_inference_data(
     if rew is not None:
         observed["rewards"] = data.rewards[idx]
         predictive["rewards"] = r_draw.reshape(shape).numpy()
+    import arviz as az
+
     idata = az.from_dict(
         posterior={"latent_path": states.reshape(shape + (D,)).numpy()},
         posterior_predictive=predictive,
@@ -109,6 +114,8 @@ def load_inference_data(path: str | os.PathLike) -> az.InferenceData:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such netCDF file")
+    import arviz as az
+
     try:
         return az.from_netcdf(str(path))
     except Exception as e:  # xarray/h5netcdf raise many types on foreign files
@@ -135,44 +142,69 @@ def aligned_positions(idata: az.InferenceData) -> np.ndarray:
 
 @torch.no_grad()
 def log_marginal_likelihood(
-    model, guide, data: TrajectoryDataset, episodes=None, n_particles: int = 64, seed: int = 0
+    model, guide, data: TrajectoryDataset, episodes=None, n_particles: int = 64, seed: int = 0,
+    use_rewards: bool | None = None, max_rows: int = 2048,
 ) -> dict:
     """Importance-weighted estimate of ``log p(o, r | a)`` per episode, with the guide as proposal.
 
     Returns per-episode ``elbo`` (the mean log weight) and ``iwae`` (log mean weight, a tighter
     bound that approaches the marginal likelihood as ``n_particles`` grows), and their gap: how
-    loose the ELBO is for this guide.
+    loose the ELBO is for this guide. ``use_rewards`` (default: when the data hold rewards) switches
+    the model's reward site, as in :func:`~delip_pyro.inference.objectives.evaluate_elbo`. Episodes
+    are scored a batch at a time, at most ``max_rows`` (episode, particle) pairs per batch (about
+    0.5 GB for 100 steps); the global random state is left as it was.
     """
     if n_particles < 1:
         raise ValueError(f"n_particles must be >= 1, got {n_particles}")
-    idx, obs, act, rew = _tensors(data, episodes)
-    B = act.shape[0]
+    idx = np.arange(data.n_episodes) if episodes is None else np.asarray(episodes)
+    if use_rewards is None:
+        use_rewards = data.has_rewards
+    device = next(model.parameters()).device
+    obs, act, rew = data_tensors(data.subset(idx), device)
+    if use_rewards and rew is None:
+        raise ValueError("log_marginal_likelihood: use_rewards=True but the data hold no rewards")
+    B = max(1, max_rows // n_particles)
+    state = torch.get_rng_state()
     torch.manual_seed(seed)
-    args = (_repeat(obs, n_particles), _repeat(act, n_particles), _repeat(rew, n_particles))
-    guide_tr = poutine.trace(guide.guide).get_trace(*args)
-    model_tr = poutine.trace(poutine.replay(model.model, trace=guide_tr)).get_trace(*args)
-    log_w = torch.zeros(n_particles * B)
-    for tr, sign in ((model_tr, 1.0), (guide_tr, -1.0)):
-        tr.compute_log_prob()
-        for site in tr.nodes.values():
-            if site["type"] == "sample" and not site_is_subsample(site):
-                log_w += sign * site["log_prob"].reshape(n_particles * B, -1).sum(-1)
-    log_w = log_w.reshape(n_particles, B).double()
+    try:
+        log_w = torch.cat([
+            _log_weights(model, guide, obs[b : b + B], act[b : b + B], None if rew is None else rew[b : b + B], n_particles, use_rewards)
+            for b in range(0, len(idx), B)
+        ], 1)  # [n_particles, episodes]
+    finally:
+        torch.set_rng_state(state)
     elbo = log_w.mean(0)
     iwae = torch.logsumexp(log_w, 0) - math.log(n_particles)
     return {
         "episodes": idx.tolist(),
-        "elbo": elbo.numpy(),
-        "iwae": iwae.numpy(),
-        "gap": (iwae - elbo).numpy(),
+        "elbo": elbo.cpu().numpy(),
+        "iwae": iwae.cpu().numpy(),
+        "gap": (iwae - elbo).cpu().numpy(),
         "n_particles": n_particles,
         "steps": int(act.shape[1]),
     }
 
 
+def _log_weights(model, guide, obs, act, rew, k: int, use_rewards: bool) -> torch.Tensor:
+    """``log p(o, r, s | a) - log q(s | o, r, a)`` of ``k`` guide draws per episode, ``[k, B]`` float64."""
+    B = act.shape[0]
+    args = (_repeat(obs, k), _repeat(act, k), _repeat(rew, k))
+    guide_tr = poutine.trace(guide.guide).get_trace(*args, register=False)
+    model_args = args if use_rewards else args[:2] + (None,)
+    model_tr = poutine.trace(poutine.replay(model.model, trace=guide_tr)).get_trace(*model_args, register=False)
+    log_w = torch.zeros(k * B, dtype=torch.float64, device=act.device)
+    for tr, sign in ((model_tr, 1.0), (guide_tr, -1.0)):
+        tr.compute_log_prob()
+        for site in tr.nodes.values():
+            if site["type"] == "sample" and not site_is_subsample(site):
+                log_w += sign * site["log_prob"].reshape(k * B, -1).sum(-1).double()
+    return log_w.reshape(k, B)
+
+
 # --- plots -----------------------------------------------------------------------------------
 def plot_latent_path(idata: az.InferenceData, episode_index: int = 0, hdi_prob: float = 0.9, ax=None):
     """The posterior over one episode's path (aligned to positions) with an HDI band, vs the truth."""
+    import arviz as az
     import matplotlib.pyplot as plt
 
     ax = ax or plt.subplots(figsize=(9, 3.5))[1]
@@ -192,6 +224,7 @@ def plot_latent_path(idata: az.InferenceData, episode_index: int = 0, hdi_prob: 
 
 def plot_predicted_signals(idata: az.InferenceData, episode_index: int = 0, hdi_prob: float = 0.9, axes=None):
     """Posterior predictive bands of the three signals (and the reward) vs what was observed."""
+    import arviz as az
     import matplotlib.pyplot as plt
 
     pp, od = idata.posterior_predictive, idata.observed_data

@@ -2,11 +2,13 @@
 
 :class:`DoorsReferenceModel` is a hand-written fitted model (latent = position) that the planner can
 be checked with against the Oracle; :func:`fit_reference_model` makes a 1-D ``DelipModel`` such a
-model, to test guides and posteriors apart from model learning.
+model, to test guides and posteriors apart from model learning, and :func:`embed_in_first_coordinate`
+puts one in the first coordinate of a larger latent.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
@@ -94,3 +96,38 @@ def fit_reference_model(model, data: TrajectoryDataset, steps: int = 1500, lr: f
     model.requires_grad_(False)
     model.train(False)
     return float(nll.detach())
+
+
+@torch.no_grad()
+def embed_in_first_coordinate(model, latent_dim: int):
+    """A frozen ``DelipModel`` of ``latent_dim`` whose first coordinate is the 1-D linear or bounded
+    ``model`` and whose other coordinates are random walks no network reads (moves of 0, the first
+    coordinate's noise, the default prior). Its log-likelihood is the 1-D model's, and its posterior's first
+    coordinate the 1-D posterior, so it tests inference in D > 1 against the exact 1-D answer."""
+    from .inference.model import DelipModel
+
+    if model.latent_dim != 1 or model.config.transition not in ("linear", "bounded"):
+        raise ValueError("embed_in_first_coordinate needs a 1-D model with the linear or bounded transition")
+    if latent_dim < 1:
+        raise ValueError(f"latent_dim must be >= 1, got {latent_dim}")
+    big = DelipModel(dataclasses.replace(model.config, latent_dim=latent_dim))
+    big.clamp_on.copy_(model.clamp_on)
+    big.prior_loc[0], big.prior_log_var[0] = model.prior_loc[0], model.prior_log_var[0]
+    tr, small = big.transition, model.transition
+    tr.A.copy_(torch.eye(latent_dim))
+    tr.A[0, 0] = small.A[0, 0]
+    tr.offset.zero_()
+    tr.offset[:, 0] = small.offset[:, 0]
+    tr.log_var.copy_(small.log_var[:, :1].expand(-1, latent_dim))
+    if small.bounded:
+        tr.low[0], tr.high[0] = small.low[0], small.high[0]
+    for name in ("observation", "reward"):
+        net, net1 = getattr(big, name), getattr(model, name)
+        net.load_state_dict({k: v for k, v in net1.state_dict().items() if k != "0.weight"}, strict=False)
+        w, w1 = net[0].weight, net1[0].weight  # first layer: [hidden, D (+ actions)]
+        w.zero_()
+        w[:, 0] = w1[:, 0]
+        w[:, latent_dim:] = w1[:, 1:]  # the reward net's one-hot action
+    big.requires_grad_(False)
+    big.train(False)
+    return big

@@ -85,7 +85,7 @@ def test_k_step_accuracy_of_the_true_dynamics_beats_the_no_door_baseline():
     assert acc1 > 0.97 and acc10 > baseline + 0.05
 
 
-def test_train_and_evaluate_model_commands(tmp_path):
+def test_train_and_evaluate_model_commands(tmp_path, capsys):
     data = tmp_path / "d.npz"
     assert main(["collect", "--episodes", "30", "--steps", "12", "--seed", "2", "--out", str(data)]) == 0
     ck = tmp_path / "m.pt"
@@ -93,10 +93,14 @@ def test_train_and_evaluate_model_commands(tmp_path):
     assert main(args) == 0
     assert main(args) == 2  # refuses to overwrite without --force or --resume
     out = tmp_path / "eval.json"
+    capsys.readouterr()
     assert main(["evaluate-model", "--model", str(ck), "--out", str(out), "--episodes", "20"]) == 0
+    line = capsys.readouterr().out.splitlines()[-1]
+    assert line.startswith("per step: held-out ELBO") and "<= IWAE (K=64)" in line and "<= exact log-likelihood" in line, line
     r = json.loads(out.read_text())
     assert 0 <= r["doors_found"] <= 4 and isinstance(r["goal_reward_found"], bool)
     assert set(r["k_step_accuracy"]) == {"0", "1", "5", "10"} and 0.0 <= r["no_door_baseline_accuracy"] <= 1.0
+    assert r["heldout_elbo_per_step"] <= r["heldout_iwae_per_step"] and r["iwae_particles"] == 64
     assert (tmp_path / "eval.png").stat().st_size > 1000
     assert main(["evaluate-model", "--model", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "e2.json")]) == 2
 
@@ -154,6 +158,14 @@ def test_exact_states_judge_the_model_apart_from_its_guide():
     assert exact["alignment"]["r2_position_on_latent"] > 0.6 > by_guide["alignment"]["r2_position_on_latent"] + 0.3
     assert exact["alignment"]["guide_r2_position_on_latent"] == pytest.approx(by_guide["alignment"]["r2_position_on_latent"])
     assert exact["heldout_log_likelihood_per_step"] > exact["heldout_elbo_per_step"] and by_guide["heldout_log_likelihood_per_step"] is None
+    # the gap in order: ELBO <= IWAE (K = 64) <= exact, each gap the exact value less the bound
+    elbo, iwae, ll = (exact[k] for k in ("heldout_elbo_per_step", "heldout_iwae_per_step", "heldout_log_likelihood_per_step"))
+    assert exact["iwae_particles"] == 64 and exact["iwae_episodes"] == 100
+    assert elbo < iwae < ll + 0.02
+    assert exact["elbo_gap_per_step"] == pytest.approx(ll - elbo) and exact["iwae_gap_per_step"] == pytest.approx(ll - iwae)
+    assert exact["smoother"] is None  # a 1-D latent has its exact answer
+    with pytest.raises(ValueError, match="iwae_particles must be an integer >= 0"):
+        DiagnosticConfig(iwae_particles=-1)
     assert evaluate_model(model, guide, held)["alignment"]["states"] == "exact"  # "auto" on a 1-D latent
     obs, act, rew = data_tensors(held)
     with pytest.raises(ValueError, match="exact states need a 1-D latent"):

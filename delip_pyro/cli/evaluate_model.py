@@ -32,9 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Score the checkpoint on held-out episodes, write the result and its figure, print the headline."""
+    config = dataclass_from_arguments(DiagnosticConfig, args)
     out = check_output(args.out, args.force)
     fig = check_output(args.figure if args.figure else out.with_suffix(".png"), args.force)
-    config = dataclass_from_arguments(DiagnosticConfig, args)
     torch.set_num_threads(args.num_threads)
     try:
         model, guide, ck = load_model_and_guide(args.model)
@@ -54,7 +54,31 @@ def run(args: argparse.Namespace) -> int:
         f"k-step accuracy {', '.join(f'{a}: {b:.3f}' for a, b in k.items())} (no-door {result['no_door_baseline_accuracy']:.3f}); "
         f"wrote {out} and {fig}"
     )
+    print(bounds_line(result))
     return 0
+
+
+def bounds_line(result: dict) -> str:
+    """The guide's gap in one line: ELBO <= IWAE <= exact per step, or the particle smoother's
+    figures where no exact value exists."""
+    iwae, exact = result["heldout_iwae_per_step"], result["heldout_log_likelihood_per_step"]
+    bounds = [f"held-out ELBO {result['heldout_elbo_per_step']:.3f}"]
+    if iwae is not None:
+        bounds.append(f"IWAE (K={result['iwae_particles']}) {iwae:.3f}")
+    if exact is not None:
+        bounds.append(f"exact log-likelihood {exact:.3f}")
+    line = "per step: " + " <= ".join(bounds)
+    if exact is not None:
+        line += f"; gap: ELBO {result['elbo_gap_per_step']:.3f}" + ("" if iwae is None else f", IWAE {result['iwae_gap_per_step']:.3f}")
+    if iwae is None:
+        line += " (IWAE skipped)"
+    sm = result.get("smoother")
+    if sm is not None:
+        line += (
+            f"; particle smoother ({sm['particles']} particles, first {sm['episodes']} episodes): log-likelihood "
+            f"{sm['log_likelihood_per_step']:.3f}, R2 {sm['r2_position_on_latent']:.3f} (guide's {sm['guide_r2_position_on_latent']:.3f})"
+        )
+    return line
 
 
 def _heldout_data(args: argparse.Namespace, config: DiagnosticConfig, ck: dict) -> TrajectoryDataset:

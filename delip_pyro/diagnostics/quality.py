@@ -1,11 +1,15 @@
 """Is a fitted DELIP model any good? Doors found, goal reward found, held-out ELBO, k-step accuracy.
 
 The model's states are aligned with the true position (:mod:`.alignment`) and its predictions are
-then read along the true position grid (:mod:`.regions` finds the doors in them).
+then read along the true position grid (:mod:`.regions` finds the doors in them). The guide is
+judged by its gap: the held-out ELBO, the importance-weighted bound (IWAE) and, for a 1-D latent,
+the exact log-likelihood on a grid, ``ELBO <= IWAE <= exact``; for a larger latent, where no grid
+exists, the guide's states are compared with a particle smoother's (:mod:`delip_pyro.inference.smoother`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -16,8 +20,10 @@ from ..data import TrajectoryDataset, data_tensors
 from ..envs import DoorsConfig, DoorsPOMDP
 from ..inference.init.grid_hmm import model_on_grid, smooth
 from ..inference.objectives import evaluate_elbo
+from ..posterior import log_marginal_likelihood
 from .alignment import align
 from .regions import count_doors, goal_reward_peaks
+from ..inference.smoother import particle_smoother
 
 HELDOUT_SEED_OFFSET = 1_000_003
 
@@ -38,6 +44,31 @@ class DiagnosticConfig:
     # guide a poor one) or "auto" (exact for a 1-D latent, else the guide's);
     # docs/findings.md#how-the-diagnostic-aligns-states
     states: Literal["auto", "guide", "exact"] = "auto"
+    # guide draws per episode of the importance-weighted bound (posterior.log_marginal_likelihood),
+    # on every held-out episode; 0: skip it
+    iwae_particles: int = 64
+    # a latent of D > 1, where no grid exists: the particle smoother's particles (0: skip it) and
+    # the number of held-out episodes it smooths, the first ones (its cost grows with both)
+    smoother_particles: int = 512
+    smoother_episodes: int = 100
+
+    def __post_init__(self) -> None:
+        def count(v) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        problems = []
+        if not (count(self.episodes) and self.episodes >= 1):
+            problems.append(f"episodes must be a positive integer, got {self.episodes!r}")
+        if not self.grid_step > 0:
+            problems.append(f"grid_step must be > 0, got {self.grid_step!r}")
+        for name in ("iwae_particles", "smoother_particles"):
+            v = getattr(self, name)
+            if not (count(v) and v >= 0):
+                problems.append(f"{name} must be an integer >= 0 (0: skip), got {v!r}")
+        if not (count(self.smoother_episodes) and self.smoother_episodes >= 1):
+            problems.append(f"smoother_episodes must be a positive integer, got {self.smoother_episodes!r}")
+        if problems:
+            raise ValueError("invalid diagnostic settings: " + "; ".join(problems))
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -46,18 +77,33 @@ class DiagnosticConfig:
 
 
 @torch.no_grad()
+def exact_grid(model, around: torch.Tensor, n_grid: int = 241, pad: float = 0.1) -> torch.Tensor:
+    """The grid ``[n_grid]`` (float64) of :func:`exact_state_means` for a 1-D ``model``: it spans
+    ``around``, the prior's +-4 sd and, for a bounded transition (``transition.bounded``, with
+    ``low`` and ``high`` ``[D]``), its box, all widened by ``pad`` of the span on each side."""
+    loc0, scale0 = (float(v.reshape(-1)[0]) for v in model.prior_params())
+    lo = min(float(around.min()), loc0 - 4 * scale0)
+    hi = max(float(around.max()), loc0 + 4 * scale0)
+    tr = getattr(model, "transition", None)
+    if getattr(tr, "bounded", False):
+        low, high = float(tr.low.reshape(-1)[0]), float(tr.high.reshape(-1)[0])
+        if math.isfinite(low):
+            lo = min(lo, low)
+        if math.isfinite(high):
+            hi = max(hi, high)
+    margin = pad * (hi - lo)
+    return torch.linspace(lo - margin, hi + margin, n_grid, dtype=torch.float64)
+
+
+@torch.no_grad()
 def exact_state_means(model, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None, around: torch.Tensor, n_grid: int = 241) -> tuple[torch.Tensor, float]:
     """The posterior means ``E[s_t | o, r, a]`` ``[N, T, 1]`` under a 1-D ``model`` itself, by exact
-    forward-backward on a grid spanning ``around`` (e.g. the guide's states), the prior's +-4 sd and a margin: the
-    states a perfect guide would give, so the alignment judges the model alone. Also the model's
+    forward-backward on :func:`exact_grid` (``around``: e.g. the guide's states): the states a
+    perfect guide would give, so the alignment judges the model alone. Also the model's
     log-likelihood ``log p(o, r | a)`` per step (the ELBO's target, without a guide's gap)."""
     if model.latent_dim != 1:
         raise ValueError("exact states need a 1-D latent; use states 'guide'")
-    loc0, scale0 = model.prior_params()
-    lo = min(float(around.min()), float(loc0 - 4 * scale0))
-    hi = max(float(around.max()), float(loc0 + 4 * scale0))
-    pad = 0.1 * (hi - lo)
-    grid = torch.linspace(lo - pad, hi + pad, n_grid, dtype=torch.float64)
+    grid = exact_grid(model, around, n_grid)
     log_p0, P, log_e = model_on_grid(model, grid, observations, actions, rewards)
     logp, gamma = smooth(log_p0, P, log_e, actions)
     return (gamma @ grid).float()[..., None], float(logp.mean()) / actions.shape[1]
@@ -83,7 +129,8 @@ def evaluate_model(
     model, guide, data: TrajectoryDataset, config: DiagnosticConfig | None = None, env: DoorsConfig | None = None, seed: int = 0, use_rewards: bool | None = None
 ) -> dict:
     """All of the diagnostic's figures for ``model`` and ``guide`` on held-out ``data`` (a dict).
-    ``use_rewards=False`` leaves the reward term out of the ELBO (a reward-free, pretrain model)."""
+    ``use_rewards=False`` leaves the reward term out of the ELBO, the IWAE and the exact and the
+    smoother's likelihoods (a reward-free, pretrain model)."""
     config = config or DiagnosticConfig()
     env = env or data.env_config
     pomdp = DoorsPOMDP(env)
@@ -96,6 +143,23 @@ def evaluate_model(
     if use_exact:
         states, exact_ll = exact_state_means(model, obs, act, rew if has_r else None, around=states)
     al = align(states.cpu().numpy(), data.positions, config.alignment)
+    elbo = evaluate_elbo(model, guide, data, seed=seed, use_rewards=has_r)
+    iwae = None
+    if config.iwae_particles > 0:
+        lml = log_marginal_likelihood(model, guide, data, n_particles=config.iwae_particles, seed=seed, use_rewards=has_r)
+        iwae = float(lml["iwae"].mean()) / act.shape[1]
+    smoother = None
+    if model.latent_dim > 1 and config.smoother_particles > 0:
+        n = min(config.smoother_episodes, data.n_episodes)
+        sm = particle_smoother(model, obs[:n], act[:n], rew[:n] if has_r else None, n_particles=config.smoother_particles, seed=seed)
+        guide_states = guide.sample_states(obs[:n], act[:n], rew[:n] if guide.config.reward_input else None, mean=True)
+        smoother = {
+            "episodes": n,
+            "particles": sm.n_particles,
+            "r2_position_on_latent": align(sm.means.cpu().numpy(), data.positions[:n]).r2,
+            "guide_r2_position_on_latent": align(guide_states.cpu().numpy(), data.positions[:n]).r2,  # on the same episodes
+            "log_likelihood_per_step": sm.log_likelihood_per_step(),
+        }
 
     x = np.round(np.arange(env.x_min, env.x_max + 1e-9, config.grid_step), 6)
     s_grid = torch.as_tensor(al.to_latent(x), dtype=torch.float32, device=states.device)
@@ -118,11 +182,21 @@ def evaluate_model(
         "open_reward_max_elsewhere": goal_elsewhere,
         "wall_penalties_found": bool(r_pred[wall_left, 0].min() < -config.threshold and r_pred[wall_right, 1].min() < -config.threshold),
         "alignment": {"method": al.method, "states": "exact" if use_exact else "guide", "r2_position_on_latent": al.r2, "slope": al.slope, "intercept": al.intercept,
-                      "guide_r2_position_on_latent": guide_r2},
+                      "guide_r2_position_on_latent": guide_r2,
+                      "smoother_r2_position_on_latent": None if smoother is None else smoother["r2_position_on_latent"]},
         "observation_mae": float(np.abs(o_pred - o_true).mean()),
         "reward_mae": float(np.abs(r_pred - r_true).mean()),
-        "heldout_elbo_per_step": evaluate_elbo(model, guide, data, seed=seed, use_rewards=has_r),
+        # the guide's gap, per step on every held-out episode: ELBO <= IWAE <= the exact log-likelihood
+        "heldout_elbo_per_step": elbo,
+        "heldout_iwae_per_step": iwae,  # None: skipped (iwae_particles 0)
+        "iwae_particles": config.iwae_particles,
+        "iwae_episodes": data.n_episodes if iwae is not None else 0,
         "heldout_log_likelihood_per_step": exact_ll,  # exact, on a grid (1-D latents with exact states; else None)
+        "elbo_gap_per_step": None if exact_ll is None else exact_ll - elbo,
+        "iwae_gap_per_step": None if exact_ll is None or iwae is None else exact_ll - iwae,
+        # D > 1: the particle smoother on the first smoother["episodes"] episodes (else None)
+        "smoother_log_likelihood_per_step": None if smoother is None else smoother["log_likelihood_per_step"],
+        "smoother": smoother,
         "k_step_accuracy": {str(k): k_step_accuracy(model, states, obs, act, k, config.threshold) for k in (0,) + tuple(config.k_steps)},
         "no_door_baseline_accuracy": float(((obs > config.threshold).sum(-1) == 0).float().mean()),
         "episodes": data.n_episodes,

@@ -43,11 +43,22 @@ class FilterConfig:
 
 
 def systematic_resample(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Indices ``[n]`` drawn by systematic resampling from normalised ``weights [m]``."""
-    positions = (rng.random() + np.arange(n)) / n
-    cdf = np.cumsum(weights)
-    cdf[-1] = 1.0
-    return np.minimum(np.searchsorted(cdf, positions, side="right"), len(weights) - 1)
+    """Indices ``[n]`` drawn by systematic resampling from normalised ``weights [m]``; for a batch of
+    beliefs ``weights [B, m]``, indices ``[B, n]``, each row with its own offset."""
+    weights = np.asarray(weights, dtype=np.float64)
+    if weights.ndim == 1:
+        positions = (rng.random() + np.arange(n)) / n
+        cdf = np.cumsum(weights)
+        cdf[-1] = 1.0
+        return np.minimum(np.searchsorted(cdf, positions, side="right"), len(weights) - 1)
+    B, m = weights.shape
+    positions = (rng.random((B, 1)) + np.arange(n)) / n
+    cdf = np.cumsum(weights, axis=1)
+    cdf[:, -1] = 1.0
+    # one search over all rows: row k's cdf and positions shifted into [k, k + 1]
+    rows = np.arange(B)[:, None]
+    idx = np.searchsorted((cdf + rows).ravel(), (positions + rows).ravel(), side="right").reshape(B, n) - rows * m
+    return np.clip(idx, 0, m - 1)
 
 
 class ParticleFilter:
