@@ -46,6 +46,8 @@ class ExperimentConfig:
     delip_time_budget_s: float = 900.0  # per training run (a cell, or a seed's pretraining)
     delip_pretrain_time_budget_s: float = 900.0
     delip_init: str = "grid-em"  # the model's start (InitConfig.method): "grid-em" or "random"
+    # Rewards-Only and the moved goal: the states the reward is learned at (TrainConfig.reward_states)
+    delip_reward_states: str = "posterior"
     drqn_max_epochs: int = 10000  # DRQN epochs are mini-batch updates (see DRQNConfig)
     drqn_pretrain_max_epochs: int = 10000
     drqn_time_limit_s: float = 900.0
@@ -62,6 +64,8 @@ class ExperimentConfig:
             raise ValueError("train_episodes must list sizes of at least 2 episodes (one is held out)")
         if not self.seeds:
             raise ValueError("seeds must list at least one seed")
+        if self.delip_reward_states not in ("posterior", "guide"):
+            raise ValueError(f"delip_reward_states must be 'posterior' or 'guide', got {self.delip_reward_states!r}")
         if self.delip_init not in ("grid-em", "random"):
             raise ValueError(f"delip_init must be 'grid-em' or 'random', got {self.delip_init!r}")
         for name in ("eval_episodes", "pretrain_episodes", "simulations", "rollout_depth", "particles", "workers"):
@@ -178,7 +182,7 @@ def _delip_train_config(config: ExperimentConfig, mode: str):
     from ..inference.training import TrainConfig
 
     pre = mode == "pretrain"
-    return TrainConfig(mode=mode, max_epochs=config.delip_max_epochs,
+    return TrainConfig(mode=mode, max_epochs=config.delip_max_epochs, reward_states=config.delip_reward_states,
                        max_steps=config.delip_pretrain_max_steps if pre else config.delip_max_steps,
                        time_budget_s=config.delip_pretrain_time_budget_s if pre else config.delip_time_budget_s)
 

@@ -32,6 +32,7 @@ from .init.start import InitConfig, InitializationError, initialize_from_grid_em
 from .loading import CHECKPOINT_KIND, build
 from .model import ModelConfig
 from .objectives import elbo_svi, evaluate_elbo, ramp, sleep_term, wake_sleep_svi
+from .reward_states import PathGuide, heldout_score, posterior_paths
 
 
 class NonFiniteLossError(TrainingError):
@@ -105,6 +106,16 @@ class TrainConfig:
     # better; in joint training it did not help.
     guide_objective: Literal["elbo", "sleep", "both"] = "elbo"
     sleep_weight: float = 1.0  # weight of the sleep term for "both" (unused by "sleep": that term alone trains the guide)
+    # Rewards-Only: where the reward net learns. "posterior": at paths drawn once per episode from the
+    # pretrained model's own reward-free posterior (exact on a grid for a 1-D latent, the particle
+    # smoother otherwise), reward_paths of them; "guide": at the pretrained guide's states
+    # (docs/findings.md#where-rewards-only-learns-the-reward)
+    reward_states: Literal["posterior", "guide"] = "posterior"
+    reward_paths: int = 16
+    # "posterior": draw the paths anew every this many SVI steps (at an epoch's end) from the posterior
+    # given the rewards too, under the reward net learned so far (Monte Carlo EM); 0: the reward-free
+    # posterior's paths throughout
+    reward_redraw_steps: int = 50
     num_threads: int = 1
     device: str = "cpu"
     pyro_validation: bool = False
@@ -118,15 +129,17 @@ class TrainConfig:
             raise ValueError(f"guide_objective must be 'sleep', 'elbo' or 'both', got {self.guide_objective!r}")
         if self.guide_objective != "elbo" and self.elbo == "jit":
             raise ValueError("guide_objective 'sleep' or 'both' needs elbo 'trace' (JitTrace_ELBO cannot host the sleep term)")
+        if self.reward_states not in ("posterior", "guide"):
+            raise ValueError(f"reward_states must be 'posterior' or 'guide', got {self.reward_states!r}")
         if not self.sleep_weight > 0:
             raise ValueError(f"sleep_weight must be > 0, got {self.sleep_weight}")
-        for name in ("max_epochs", "batch_size", "n_bins", "checkpoint_every", "num_threads", "eval_episodes"):
+        for name in ("max_epochs", "batch_size", "n_bins", "checkpoint_every", "num_threads", "eval_episodes", "reward_paths"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("freeze_model_epochs", "clamp_epochs", "transition_clamp_epochs", "annealing_epochs"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 or None (by the start), got {getattr(self, name)}")
-        for name in ("max_steps", "divergence_epochs", "freeze_transition_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+        for name in ("max_steps", "reward_redraw_steps", "divergence_epochs", "freeze_transition_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.temper_start <= 1:
@@ -233,8 +246,11 @@ class Trainer:
         self._set_configs(data, resumed, pre, pretrained, model_config, guide_config, init_config, grid_config)
         self._build_networks(pre)
         self._prepare_data(data)
+        self.path_guide = self.heldout_paths = None
         if config.mode == "rewards-only":
             self._hold_all_but_the_reward_net()
+            if config.reward_states == "posterior":
+                self._draw_posterior_paths()
         self.optim = self._make_optim()
         self._reset_progress()
         if resumed is None and self.init_config.method == "grid-em":
@@ -336,6 +352,23 @@ class Trainer:
         for p in self.guide.parameters():
             p.requires_grad_(False)
 
+    def _draw_posterior_paths(self, with_rewards: bool = False) -> None:
+        """Rewards-Only at the pretrained model's posterior: paths for the training episodes (the
+        guide of SVI) and for the episodes scored each epoch, from the reward-free posterior or
+        (``with_rewards``) the posterior given the rewards under the reward net so far."""
+        self.paths_step = getattr(self, "step", 0)
+        n, seed = self.config.reward_paths, self.seed + 7919 * self.paths_step
+        obs, act, rew = data_tensors(self.eval_data, self.device, with_rewards=True)
+        self.path_guide = PathGuide(posterior_paths(self.model, self.obs, self.act, n, seed=seed, rew=self.rew if with_rewards else None))
+        self.heldout_paths = posterior_paths(self.model, obs, act, n, seed=seed + 1, rew=rew if with_rewards else None)
+
+    def _maybe_redraw_paths(self) -> None:
+        """Monte Carlo EM: new paths given the rewards once ``reward_redraw_steps`` steps have passed."""
+        every = self.config.reward_redraw_steps
+        if self.path_guide is not None and every and self.step - self.paths_step >= every:
+            self._draw_posterior_paths(with_rewards=True)
+            self.best_heldout, self.stale_epochs = -math.inf, 0  # new paths, a new held-out score
+
     def _reset_progress(self) -> None:
         """The counters and records of a run that has not trained yet."""
         self.epoch = 0
@@ -398,7 +431,10 @@ class Trainer:
         return self.model.model(obs, act, rew, index=index, n_total=n_total, annealing=annealing, likelihood_scale=temper)
 
     def _guide_fn(self, obs, act, index, annealing, temper, rew=None, *, n_total):
-        """The guide's Pyro program on a batch (registered unless only the reward net learns)."""
+        """The guide's Pyro program on a batch (registered unless only the reward net learns; the
+        posterior's paths for Rewards-Only at the posterior)."""
+        if self.path_guide is not None:
+            return self.path_guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing)
         return self.guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing, register=self.config.mode != "rewards-only")
 
     def _guide_fn_no_grad(self, *args, **kwargs):
@@ -486,6 +522,9 @@ class Trainer:
             "schedule": self.schedule.to_dict(),
             "falling_epochs": self.falling_epochs,
             "saved_exact": self.saved_exact,
+            # Rewards-Only at the posterior: the paths in use (drawn under the reward net of their step)
+            "posterior_paths": None if self.path_guide is None else {
+                "train": self.path_guide.paths.cpu(), "heldout": self.heldout_paths.cpu(), "step": self.paths_step},
             "data": {k: self.train_data.metadata.get(k) for k in ("seed", "policy", "env")}
             | {"episodes": self.train_data.n_episodes + self.heldout_data.n_episodes},
             "metadata": run_metadata(self.seed, self.config.to_dict(), model=self.model_config.to_dict(), guide=self.guide_config.to_dict(),
@@ -512,6 +551,10 @@ class Trainer:
         self.sampler.load_state_dict(ck["sampler"])
         self.init_report = ck.get("init_report")
         self.falling_epochs, self.saved_exact = ck.get("falling_epochs", 0), ck.get("saved_exact")
+        paths = ck.get("posterior_paths")
+        if self.path_guide is not None and paths is not None:
+            self.path_guide = PathGuide(paths["train"].to(self.device))
+            self.heldout_paths, self.paths_step = paths["heldout"].to(self.device), paths["step"]
         restore_rng_state(ck["rng"])
 
     def _log(self, row: dict, fresh: bool) -> None:
@@ -537,6 +580,7 @@ class Trainer:
         try:
             while self.epoch < max_epochs:
                 row = self._train_epoch(t_start)
+                self._maybe_redraw_paths()
                 self._record(row, fresh_log)
                 fresh_log = False
                 self._update_bar(bar, row)
@@ -565,7 +609,8 @@ class Trainer:
         """Stop with the last good checkpoint kept if the held-out ELBO has fallen ``divergence_epochs``
         epochs in a row and the exact likelihood is below the last checkpoint's."""
         n = self.config.divergence_epochs
-        if not n or self.falling_epochs < n:
+        # Rewards-Only holds the environment model: a falling held-out score is the reward's fit, not drift
+        if not n or self.falling_epochs < n or self.config.mode == "rewards-only":
             return
         exact = self._exact_heldout()
         if exact is not None and self.saved_exact is not None and exact >= self.saved_exact:
@@ -592,7 +637,7 @@ class Trainer:
         self.epoch += 1
         n_total, T = self.act.shape
         train_elbo = -float(np.mean(losses)) / (n_total * T)
-        held = evaluate_elbo(self.model, self.guide, self.eval_data, seed=self.seed + self.epoch, use_rewards=self.use_rewards)
+        held = self._heldout_elbo()
         self.elapsed_s = time.perf_counter() - t_start
         if not math.isfinite(held):
             raise NonFiniteLossError(f"the held-out ELBO became {held} at epoch {self.epoch}; the last good checkpoint {self.out} was kept")
@@ -615,6 +660,14 @@ class Trainer:
             "elapsed_s": round(self.elapsed_s, 2),
             "seconds_per_step": round(self._svi_seconds() / max(1, self.step), 4),
         }
+
+    def _heldout_elbo(self) -> float:
+        """The held-out ELBO per step of this epoch: the guide's, or (Rewards-Only at the posterior)
+        that of the posterior's paths."""
+        if self.heldout_paths is not None:
+            obs, act, rew = data_tensors(self.eval_data, self.device, with_rewards=True)
+            return heldout_score(self.model, self.heldout_paths, obs, act, rew)
+        return evaluate_elbo(self.model, self.guide, self.eval_data, seed=self.seed + self.epoch, use_rewards=self.use_rewards)
 
     def _svi_step(self, idx: np.ndarray, ann: torch.Tensor, temper: torch.Tensor) -> float:
         """One SVI step on the episodes ``idx [B]``; its loss (a non-finite one stops the run)."""

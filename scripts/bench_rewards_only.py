@@ -1,0 +1,96 @@
+"""Rewards-Only and the moved goal against their targets: one pretrained model per seed (8,000
+reward-free episodes), the reward learned from few rewarded episodes, DELIP against DRQN
+Rewards-Only on the same data, 100 evaluation episodes at 2,000 simulations.
+
+    python scripts/bench_rewards_only.py --out runs/rewards_only --resume
+
+It runs through the sweep engine (``delip experiment``'s), so an interrupted run continues with
+``--resume`` and the finished cells are kept. It prints one line per cell, then the targets:
+Rewards-Only DELIP at each size against 80 and against DRQN + 10, the moved goal (``--moved-sizes``,
+goal at door 1) against the standard goal, and the reward fit's minutes. Measured figures:
+docs/findings.md#where-rewards-only-learns-the-reward.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from delip_pyro.experiments.methods import REGISTRY, ExperimentConfig
+from delip_pyro.experiments.sweep import Cell, plan_cells, run_sweep
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--sizes", type=int, nargs="+", default=[100, 400], help="rewarded episodes of the Rewards-Only cells")
+    p.add_argument("--moved-sizes", type=int, nargs="*", default=[400], help="rewarded episodes of the moved-goal cells")
+    p.add_argument("--methods", nargs="+", default=["delip", "drqn"])
+    p.add_argument("--reward-states", choices=("posterior", "guide"), default="posterior", help="where DELIP learns the reward")
+    p.add_argument("--eval-episodes", type=int, default=100)
+    p.add_argument("--simulations", type=int, default=2000)
+    p.add_argument("--pretrain-episodes", type=int, default=8000)
+    p.add_argument("--drqn-epochs", type=int, default=1500, help="DRQN's update budget, pretraining and each cell")
+    p.add_argument("--workers", type=int, default=1, help="cells (and pretrainings) run at once")
+    p.add_argument("--out", default="runs/rewards_only")
+    p.add_argument("--resume", action="store_true")
+    args = p.parse_args(argv)
+    config = ExperimentConfig(
+        variants=("rewards-only", "changed-reward"), methods=tuple(args.methods), train_episodes=tuple(sorted(set(args.sizes) | set(args.moved_sizes))),
+        seeds=tuple(args.seeds), eval_episodes=args.eval_episodes, simulations=args.simulations, pretrain_episodes=args.pretrain_episodes,
+        # delip train's own step limits; the budgets are safety nets only
+        delip_max_steps=400, delip_pretrain_max_steps=400, delip_time_budget_s=1800.0, delip_pretrain_time_budget_s=3600.0,
+        delip_reward_states=args.reward_states, drqn_max_epochs=args.drqn_epochs, drqn_pretrain_max_epochs=args.drqn_epochs,
+        drqn_time_limit_s=1800.0, workers=args.workers,
+    )
+    cells = [c for c in plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY) if _wanted(c, args)]
+    print(f"{len(cells)} cells -> {args.out}", flush=True)
+    outcome = run_sweep(config, cells, REGISTRY, args.out, resume=args.resume, workers=args.workers, progress=True)
+    records = [json.loads(line) for line in (Path(args.out) / "results.jsonl").read_text().splitlines()]
+    ok = {r["cell_id"]: r for r in records if r["status"] == "ok"}
+    for c in cells:
+        r = ok.get(c.cell_id)
+        if r is None:
+            print(f"{c.cell_id}: failed or missing")
+            continue
+        print(f"{c.cell_id}: return {r['mean_return']:.2f} +- {r['stderr_return']:.2f}, regret {r['mean_regret']:.2f}, "
+              f"train {r['train_seconds'] / 60:.2f} min")
+    _targets([ok[c.cell_id] for c in cells if c.cell_id in ok], args)
+    return 1 if outcome.failed else 0
+
+
+def _wanted(cell: Cell, args) -> bool:
+    """The cells of the targets: Rewards-Only at ``--sizes``, the moved goal at ``--moved-sizes``."""
+    return cell.train_episodes in (args.sizes if cell.variant == "rewards-only" else args.moved_sizes)
+
+
+def _targets(records: list[dict], args) -> None:
+    """Mean over seeds (+- standard error over seeds) per cell kind, and the targets' verdicts."""
+    by = defaultdict(list)
+    for r in records:
+        by[(r["variant"], r["method"], r["train_episodes"])].append(r)
+    mean = {}
+    for key, rs in sorted(by.items()):
+        x = np.array([r["mean_return"] for r in rs])
+        se = x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else float("nan")
+        mean[key] = x.mean()
+        fit = max(r["train_seconds"] for r in rs) / 60
+        print(f"{key[0]} {key[1]} n={key[2]}: {x.mean():.2f} +- {se:.2f} over {len(x)} seeds {np.round(x, 2).tolist()}; slowest fit {fit:.2f} min")
+    for n in args.sizes:
+        d, q = mean.get(("rewards-only", "delip", n)), mean.get(("rewards-only", "drqn", n))
+        if d is not None:
+            lead = "" if q is None else f", {d - q:+.2f} against DRQN (target >= +10: {'met' if d - q >= 10 else 'not met'})"
+            print(f"target rewards-only n={n}: DELIP {d:.2f} (target >= 80: {'met' if d >= 80 else 'not met'}){lead}")
+    for n in args.moved_sizes:
+        m, s = mean.get(("changed-reward", "delip", n)), mean.get(("rewards-only", "delip", n))
+        if m is not None and s is not None:
+            print(f"target moved goal n={n}: DELIP {m:.2f} against {s:.2f} with the standard goal (within 10: {'met' if abs(m - s) <= 10 else 'not met'})")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
