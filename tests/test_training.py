@@ -256,3 +256,31 @@ def test_a_falling_elbo_with_a_falling_likelihood_stops_and_keeps_the_last_good_
     tr._check_divergence()
     with pytest.raises(ValueError, match="divergence_epochs"):
         TrainConfig(divergence_epochs=-1)
+
+
+def test_the_iwae_objective_is_per_trajectory_and_trains(data, tmp_path):
+    # RenyiELBO with alpha 0 keeps the plate over trajectories: its bound is the sum of each
+    # trajectory's importance-weighted bound (posterior.log_marginal_likelihood), well above the ELBO
+    import pyro
+    from pyro.infer import RenyiELBO, Trace_ELBO
+
+    from delip_pyro.posterior import log_marginal_likelihood
+
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=1, elbo="iwae", iwae_particles=4)
+    assert math.isfinite(tr.run()["heldout_elbo_per_step"])
+    model, guide = tr.model, tr.guide
+    obs, act, rew = tr.obs[:20], tr.act[:20], tr.rew[:20]
+
+    def m(o, a, r):
+        return model.model(o, a, r, register=False)
+
+    def g(o, a, r):
+        return guide.guide(o, a, r, register=False)
+
+    pyro.set_rng_seed(0)
+    iwae = -sum(RenyiELBO(alpha=0.0, num_particles=64).loss(m, g, obs, act, rew) for _ in range(3)) / 3 / act.numel()
+    elbo = -sum(Trace_ELBO(num_particles=64).loss(m, g, obs, act, rew) for _ in range(3)) / 3 / act.numel()
+    ref = log_marginal_likelihood(model, guide, tr.train_data, episodes=list(range(20)), n_particles=64)
+    per_step = float(ref["iwae"].sum()) / act.numel()
+    # (a bound over the whole batch at once would sit within log(64) / (20 * 15) of the ELBO)
+    assert iwae > elbo + 1.0 and abs(iwae - per_step) < 0.1 * (iwae - elbo), (elbo, iwae, per_step)

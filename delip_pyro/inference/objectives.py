@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Callable
 
 import torch
-from pyro.infer import SVI, JitTrace_ELBO, Trace_ELBO
+from pyro.infer import SVI, JitTrace_ELBO, RenyiELBO, Trace_ELBO
 
 from ..data import TrajectoryDataset, data_tensors
 from ..errors import TrainingError
@@ -24,8 +24,12 @@ def ramp(epoch: int, start: float, epochs: int) -> float:
     return min(1.0, start + (1.0 - start) * epoch / epochs)
 
 
-def elbo_svi(model_fn: Callable, guide_fn: Callable, optim, jit: bool = False) -> SVI:
-    """SVI on the ELBO alone: model and guide both follow its gradient (the paper's objective)."""
+def elbo_svi(model_fn: Callable, guide_fn: Callable, optim, jit: bool = False, iwae_particles: int = 0) -> SVI:
+    """SVI on the ELBO alone: model and guide both follow its gradient (the paper's objective).
+    ``iwae_particles`` K > 0: on the importance-weighted bound instead, Pyro's ``RenyiELBO`` with
+    alpha 0 (its log-mean-weight is per trajectory: the plate over trajectories is kept)."""
+    if iwae_particles:
+        return SVI(model_fn, guide_fn, optim, RenyiELBO(alpha=0.0, num_particles=iwae_particles))
     return SVI(model_fn, guide_fn, optim, JitTrace_ELBO() if jit else Trace_ELBO())
 
 

@@ -98,7 +98,10 @@ class TrainConfig:
     # held-out log-likelihood is below the last checkpoint's; checkpoints wait while it falls. 0: never
     divergence_epochs: int = 5
     checkpoint_every: int = 10
-    elbo: Literal["trace", "jit"] = "trace"
+    # the objective: "trace" (Trace_ELBO), "jit" (its compiled twin) or "iwae": RenyiELBO with alpha 0,
+    # the importance-weighted bound of iwae_particles guide draws per trajectory
+    elbo: Literal["trace", "jit", "iwae"] = "trace"
+    iwae_particles: int = 4
     # how the guide learns: "elbo" = the ELBO's own guide gradient (the paper's); "sleep" = the sleep
     # phase of wake-sleep (maximise log q of trajectories the current model simulates for the batch's
     # actions; the model still learns by Trace_ELBO); "both" = their sum. Measured
@@ -123,17 +126,17 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.mode not in ("full", "pretrain", "rewards-only"):
             raise ValueError(f"mode must be full, pretrain or rewards-only, got {self.mode!r}")
-        if self.elbo not in ("trace", "jit"):
-            raise ValueError(f"elbo must be 'trace' or 'jit', got {self.elbo!r}")
+        if self.elbo not in ("trace", "jit", "iwae"):
+            raise ValueError(f"elbo must be 'trace', 'jit' or 'iwae', got {self.elbo!r}")
         if self.guide_objective not in ("sleep", "elbo", "both"):
             raise ValueError(f"guide_objective must be 'sleep', 'elbo' or 'both', got {self.guide_objective!r}")
-        if self.guide_objective != "elbo" and self.elbo == "jit":
-            raise ValueError("guide_objective 'sleep' or 'both' needs elbo 'trace' (JitTrace_ELBO cannot host the sleep term)")
+        if self.guide_objective != "elbo" and self.elbo != "trace":
+            raise ValueError("guide_objective 'sleep' or 'both' needs elbo 'trace' (only Trace_ELBO hosts the sleep term)")
         if self.reward_states not in ("posterior", "guide"):
             raise ValueError(f"reward_states must be 'posterior' or 'guide', got {self.reward_states!r}")
         if not self.sleep_weight > 0:
             raise ValueError(f"sleep_weight must be > 0, got {self.sleep_weight}")
-        for name in ("max_epochs", "batch_size", "n_bins", "checkpoint_every", "num_threads", "eval_episodes", "reward_paths"):
+        for name in ("max_epochs", "batch_size", "n_bins", "checkpoint_every", "num_threads", "eval_episodes", "reward_paths", "iwae_particles"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("freeze_model_epochs", "clamp_epochs", "transition_clamp_epochs", "annealing_epochs"):
@@ -423,7 +426,7 @@ class Trainer:
             weight = c.sleep_weight if c.guide_objective == "both" else 1.0
             # sleep_loss is looked up at each step, so a replaced one takes effect
             return wake_sleep_svi(self._model_fn, guide_fn, self.optim, lambda act, n: self.sleep_loss(act, n), weight)
-        return elbo_svi(self._model_fn, self._guide_fn, self.optim, jit=c.elbo == "jit")
+        return elbo_svi(self._model_fn, self._guide_fn, self.optim, jit=c.elbo == "jit", iwae_particles=c.iwae_particles if c.elbo == "iwae" else 0)
 
     # (tensors positional, constants as keywords: what JitTrace_ELBO can trace)
     def _model_fn(self, obs, act, index, annealing, temper, rew=None, *, n_total):

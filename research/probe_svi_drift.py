@@ -1,0 +1,71 @@
+"""Where joint SVI loses the doors: the grid-EM start of one seed saved once, then joint-SVI
+variants continued from it epoch by epoch, each epoch's model judged on 300 fresh episodes by the
+diagnostic (doors, the model's exact R^2, the guide's, ELBO and exact log-likelihood per step).
+Prints one JSON line per (variant, epoch).
+
+    python research/probe_svi_drift.py --seed 2 --variants joint clamp_all lr1e-3 iwae4 --epochs 2 --out runs/drift
+
+Measured: docs/findings.md#does-joint-svi-keep-the-model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import warnings
+from pathlib import Path
+
+from delip_pyro.data import collect_random
+from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model
+from delip_pyro.inference.loading import load_model_and_guide
+from delip_pyro.inference.training import TrainConfig, Trainer
+
+VARIANTS = {
+    "joint": {},
+    "freeze_tr": {"freeze_transition_epochs": 1000},
+    "lr1e-3": {"lr": 1e-3},
+    "clamp_all": {"clamp_epochs": 1000},
+    "guide_only": {"freeze_model_epochs": 1000},
+    "iwae4": {"elbo": "iwae", "iwae_particles": 4},
+}
+
+
+def judge(ck: Path, held, seed: int) -> dict:
+    """The diagnostic's headline figures for the checkpoint ``ck``."""
+    model, guide, _ = load_model_and_guide(ck)
+    r = evaluate_model(model, guide, held, DiagnosticConfig(iwae_particles=0, k_steps=(1,)), seed=seed)
+    return {"doors": r["doors_found"], "spurious": r["spurious_door_regions"], "goal": r["goal_reward_found"],
+            "r2": round(r["alignment"]["r2_position_on_latent"], 3), "guide_r2": round(r["alignment"]["guide_r2_position_on_latent"], 3),
+            "elbo": round(r["heldout_elbo_per_step"], 3), "exact": round(r["heldout_log_likelihood_per_step"], 3)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seed", type=int, default=2)
+    p.add_argument("--variants", nargs="+", default=["joint", "clamp_all", "lr1e-3", "iwae4"], choices=sorted(VARIANTS))
+    p.add_argument("--epochs", type=int, default=2)
+    p.add_argument("--out", default="runs/drift")
+    args = p.parse_args(argv)
+    warnings.filterwarnings("ignore")
+    out = Path(args.out) / f"s{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    data = collect_random(8000, seed=args.seed)
+    held = collect_random(300, seed=HELDOUT_SEED_OFFSET + args.seed)
+    start = out / "start.pt"
+    if not start.exists():  # the start alone: delip train's, saved before any SVI step
+        Trainer(data, out / "partial.pt", args.seed, progress=False, force=True).save()
+        shutil.move(out / "partial.pt", start)
+    print(json.dumps({"seed": args.seed, "variant": "start", "epoch": 0, **judge(start, held, args.seed)}), flush=True)
+    for v in args.variants:
+        ck = out / f"{v}.pt"
+        shutil.copy(start, ck)
+        for epoch in range(1, args.epochs + 1):
+            tr = Trainer(data, ck, args.seed, config=TrainConfig(max_steps=0, max_epochs=epoch, checkpoint_every=1, **VARIANTS[v]), progress=False, resume=True)
+            tr.run()
+            print(json.dumps({"seed": args.seed, "variant": v, "epoch": epoch, "step": tr.step, **judge(ck, held, args.seed)}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
