@@ -115,3 +115,29 @@ def test_rewards_only_at_the_posterior_resumes_exactly(pretrained, tmp_path):
     assert a["posterior_paths"]["step"] == b["posterior_paths"]["step"] == 3 * 2
     assert torch.equal(a["posterior_paths"]["train"], b["posterior_paths"]["train"])
     assert all(torch.equal(a["model_state"][k], b["model_state"][k]) for k in a["model_state"])
+
+
+def test_rewards_only_refuses_a_start_that_is_not_a_reward_free_model_of_its_environment(pretrained, tmp_path, capsys):
+    from delip_pyro.cli import main
+    from delip_pyro.envs import DoorsConfig
+    from delip_pyro.errors import TrainingError
+
+    path, _ = pretrained
+    cfg = TrainConfig(mode="rewards-only", max_epochs=1, batch_size=10)
+    other = collect_random(20, seed=1, n_steps=20, config=DoorsConfig(doors=(-9.0, -2.0, 5.0, 10.0), goal_door=3))
+    with pytest.raises(TrainingError, match=f"{path}: was pretrained on another environment \\(doors "):
+        Trainer(other, tmp_path / "a.pt", seed=0, config=cfg, pretrained=path, progress=False)
+    # a moved goal is the same environment with other rewards: accepted
+    Trainer(collect_random(20, seed=1, n_steps=20, config=DoorsConfig(goal_door=1)), tmp_path / "b.pt", seed=0, config=cfg, pretrained=path, progress=False)
+    # a Full-Env checkpoint's guide reads rewards
+    full = tmp_path / "full.pt"
+    Trainer(collect_random(20, seed=1, n_steps=20), full, seed=0, model_config=ModelConfig(hidden_dim=8), config=TrainConfig(max_epochs=1, batch_size=10),
+            progress=False, init_config=InitConfig(method="random")).run()
+    with pytest.raises(TrainingError, match=f"{full}: its guide reads rewards"):
+        Trainer(collect_random(20, seed=1, n_steps=20), tmp_path / "c.pt", seed=0, config=cfg, pretrained=full, progress=False)
+    # reward-free data for a Rewards-Only run: one error naming the file, before any work
+    free = tmp_path / "free.npz"
+    collect_random(20, seed=1, n_steps=20).without_rewards().save(free)
+    assert main(["train", "--mode", "rewards-only", "--data", str(free), "--pretrained", str(path), "--seed", "0", "--out", str(tmp_path / "d.pt")]) == 2
+    assert f"{free}: holds reward-free episodes; --mode rewards-only needs rewarded ones" in capsys.readouterr().err
+    assert not (tmp_path / "d.pt").exists()

@@ -49,6 +49,9 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.out, args.force, args.resume)
     config = train_config(args)
     data = TrajectoryDataset.load(args.data)
+    if config.mode in ("full", "rewards-only") and not data.has_rewards:
+        raise CommandError(f"{args.data}: holds reward-free episodes; --mode {config.mode} needs rewarded ones"
+                           + (" (reward-free data pretrain a model: --mode pretrain)" if config.mode == "rewards-only" else ""))
     print(config.stopping_rule(), flush=True)
     try:
         trainer = Trainer(

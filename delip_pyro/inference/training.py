@@ -209,6 +209,31 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
     )
 
 
+# what Rewards-Only may change: the rewards (where the goal is and what it and the walls pay)
+REWARD_FIELDS = ("goal_door", "goal_reward", "wall_penalty", "horizon", "gamma")
+
+
+def _check_pretrained(pre: dict, path, data: TrajectoryDataset) -> None:
+    """Refuse a Rewards-Only start whose checkpoint ``path`` is not a reward-free model of the
+    rewarded data's environment (the same corridor, doors and noise; the rewards may differ)."""
+    if pre.get("guide_config", {}).get("reward_input"):
+        raise TrainingError(f"{path}: its guide reads rewards (a mode {pre.get('mode', 'full')!r} checkpoint); "
+                            "Rewards-Only starts from a reward-free model: train one with --mode pretrain")
+    saved = (pre.get("data") or {}).get("env")
+    if saved is None:
+        return
+    ours = data.env_config.to_dict()
+    differ = [k for k in ours if k not in REWARD_FIELDS and k in saved and _as_tuple(saved[k]) != _as_tuple(ours[k])]
+    if differ:
+        what = ", ".join(f"{k} {saved[k]} there, {ours[k]} in the rewarded data" for k in differ)
+        raise TrainingError(f"{path}: was pretrained on another environment ({what}); "
+                            "Rewards-Only needs the pretraining's environment, with only the rewards changed")
+
+
+def _as_tuple(v):
+    return tuple(v) if isinstance(v, (list, tuple)) else v
+
+
 def _check_finite_data(obs, act, rew) -> None:
     """Refuse training data holding NaN or infinite observations or rewards."""
     for name, x in (("observations", obs), ("rewards", rew)):
@@ -277,7 +302,7 @@ class Trainer:
             if not data.has_rewards:
                 raise TrainingError("mode 'rewards-only' needs a dataset with rewards")
             if pretrained is None and not resume:
-                raise TrainingError("mode 'rewards-only' needs --pretrained CKPT (a pretrain or full checkpoint)")
+                raise TrainingError("mode 'rewards-only' needs --pretrained CKPT (a checkpoint of mode pretrain)")
         self.device = torch.device(config.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise TrainingError("--device cuda was asked for, but no CUDA device is available")
@@ -306,6 +331,8 @@ class Trainer:
         if (model_config.obs_dim, model_config.n_actions) != (data.obs_dim, data.n_actions):
             raise TrainingError(f"the model is of a task with {model_config.obs_dim} signals and {model_config.n_actions} actions, "
                                 f"the data of one with {data.obs_dim} and {data.n_actions}")
+        if pre is not None:
+            _check_pretrained(pre, pretrained, data)
         self.model_config, self.guide_config = model_config, guide_config
         self.init_config, self.grid_config = init_config or InitConfig(), grid_config or GridEMConfig()
         if self.config.mode == "rewards-only":  # the pretrained model is the start
