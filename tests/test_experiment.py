@@ -21,6 +21,7 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
     for r in records:
         assert {"method", "episodes", "seed", "mean_return", "stderr_return", "mean_regret", "seconds_per_step",
                 "simulations_per_step", "config", "version", "variant", "train_episodes", "train_seconds"} <= set(r)
+        assert len(r["action_counts"]) == 3 and sum(r["action_counts"]) == 2 * 100  # 2 episodes of 100 steps
     ro = [r for r in records if r["variant"] == "rewards-only" and r["method"] in ("delip", "drqn")]
     assert len(ro) == 4
     # the seed's reward-free pretraining was built once per method and shared by both sizes

@@ -146,7 +146,9 @@ def _evaluate(agent, cell: Cell, config: ExperimentConfig) -> dict:
     from ..evaluation import evaluate_agent
 
     result = evaluate_agent(agent, config.eval_episodes, eval_seed(cell), config.env_config(cell.variant), progress=False)
-    result.pop("per_episode", None)
+    episodes = result.pop("per_episode", None) or []
+    # how often each action was taken over every episode: tells a degenerate policy (e.g. always "open")
+    result["action_counts"] = np.sum([e["action_counts"] for e in episodes], axis=0).tolist() if episodes else None
     return result
 
 
