@@ -28,6 +28,9 @@ VARIANTS = {
     "clamp_all": {"clamp_epochs": 1000},
     "guide_only": {"freeze_model_epochs": 1000},
     "iwae4": {"elbo": "iwae", "iwae_particles": 4},
+    "exact": {"model_states": "exact"},
+    "exact_lr3e-4": {"model_states": "exact", "lr": 3e-4},
+    "lr3e-4": {"lr": 3e-4},
 }
 
 

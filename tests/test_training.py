@@ -284,3 +284,33 @@ def test_the_iwae_objective_is_per_trajectory_and_trains(data, tmp_path):
     per_step = float(ref["iwae"].sum()) / act.numel()
     # (a bound over the whole batch at once would sit within log(64) / (20 * 15) of the ELBO)
     assert iwae > elbo + 1.0 and abs(iwae - per_step) < 0.1 * (iwae - elbo), (elbo, iwae, per_step)
+
+
+def test_exact_model_states_follow_the_exact_likelihoods_gradient(data, tmp_path):
+    # Fisher's identity: the mean gradient of log p(o, r, s | a) at exact posterior paths is the
+    # gradient of the exact log-likelihood, which --model-states exact makes the model's SVI gradient
+    from pyro import poutine
+
+    from delip_pyro.inference.init.exact_guide import latent_grid
+    from delip_pyro.inference.init.grid_hmm import forward, model_on_grid
+
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=3, model_states="exact", clamp_epochs=0)
+    tr.run()
+    model = tr.model
+    obs, act, rew = tr.obs[:20], tr.act[:20], tr.rew[:20]
+    params = list(model.observation.parameters())
+    grid = latent_grid(model, 241)
+    exact = forward(*model_on_grid(model, grid, obs.double(), act, rew.double()), act)[0].sum()
+    g_exact = torch.cat([g.reshape(-1) for g in torch.autograd.grad(exact, params)])
+    g_mc = torch.zeros_like(g_exact)
+    torch.manual_seed(0)
+    for _ in range(100):
+        paths = tr._exact_paths(obs, act, rew)
+        cond = poutine.condition(model.model, data={f"s_{t + 1}": paths[:, t] for t in range(act.shape[1])})
+        lp = poutine.trace(cond).get_trace(obs, act, rew, register=False).log_prob_sum()
+        g_mc += torch.cat([g.reshape(-1) for g in torch.autograd.grad(lp, params)]) / 100
+    assert float(torch.nn.functional.cosine_similarity(g_mc, g_exact.float(), dim=0)) > 0.95
+    with pytest.raises(ValueError, match="model_states must be"):
+        TrainConfig(model_states="smc")
+    with pytest.raises(ValueError, match="model_states 'exact' needs"):
+        TrainConfig(model_states="exact", guide_objective="sleep")

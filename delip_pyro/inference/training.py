@@ -27,11 +27,12 @@ from ..errors import TrainingError
 from ..io import run_metadata
 from .guide import GuideConfig
 from .init.grid_em import GridEMConfig
-from .init.exact_guide import exact_log_likelihood
+from .init.exact_guide import exact_log_likelihood, latent_grid
 from .init.start import InitConfig, InitializationError, initialize_from_grid_em
 from .loading import CHECKPOINT_KIND, build
 from .model import ModelConfig
-from .objectives import elbo_svi, evaluate_elbo, ramp, sleep_term, wake_sleep_svi
+from .init.grid_hmm import forward, model_on_grid, sample_paths
+from .objectives import elbo_svi, evaluate_elbo, exact_posterior_svi, ramp, sleep_term, wake_sleep_svi
 from .reward_states import PathGuide, heldout_score, posterior_paths
 
 
@@ -109,6 +110,11 @@ class TrainConfig:
     # better; in joint training it did not help.
     guide_objective: Literal["elbo", "sleep", "both"] = "elbo"
     sleep_weight: float = 1.0  # weight of the sleep term for "both" (unused by "sleep": that term alone trains the guide)
+    # where the model's gradient takes its states (not Rewards-Only): "guide", the ELBO of the amortised
+    # guide (the paper's); "exact" (1-D latents): a path per episode from the model's exact grid posterior
+    # at every step, so the model follows its exact likelihood's gradient, and the amortised guide
+    # learns log q of the same paths (docs/findings.md#seeds-2-4-the-doors-go-in-the-first-epoch)
+    model_states: Literal["guide", "exact"] = "guide"
     # Rewards-Only: where the reward net learns. "posterior": at paths drawn once per episode from the
     # pretrained model's own reward-free posterior (exact on a grid for a 1-D latent, the particle
     # smoother otherwise), reward_paths of them; "guide": at the pretrained guide's states
@@ -132,6 +138,10 @@ class TrainConfig:
             raise ValueError(f"guide_objective must be 'sleep', 'elbo' or 'both', got {self.guide_objective!r}")
         if self.guide_objective != "elbo" and self.elbo != "trace":
             raise ValueError("guide_objective 'sleep' or 'both' needs elbo 'trace' (only Trace_ELBO hosts the sleep term)")
+        if self.model_states not in ("guide", "exact"):
+            raise ValueError(f"model_states must be 'guide' or 'exact', got {self.model_states!r}")
+        if self.model_states == "exact" and (self.guide_objective != "elbo" or self.elbo != "trace"):
+            raise ValueError("model_states 'exact' needs elbo 'trace' and guide_objective 'elbo' (the exact paths train the guide)")
         if self.reward_states not in ("posterior", "guide"):
             raise ValueError(f"reward_states must be 'posterior' or 'guide', got {self.reward_states!r}")
         if not self.sleep_weight > 0:
@@ -448,6 +458,10 @@ class Trainer:
     def _make_svi(self):
         """SVI on the ELBO, or (``guide_objective`` sleep or both) the wake-sleep objective."""
         c = self.config
+        if c.model_states == "exact" and c.mode != "rewards-only":
+            if self.model.latent_dim != 1:
+                raise TrainingError("--model-states exact needs a 1-D latent (an exact grid posterior)")
+            return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, self._guide_path_loss)
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
             weight = c.sleep_weight if c.guide_objective == "both" else 1.0
@@ -466,6 +480,22 @@ class Trainer:
         if self.path_guide is not None:
             return self.path_guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing)
         return self.guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing, register=self.config.mode != "rewards-only")
+
+    @torch.no_grad()
+    def _exact_paths(self, obs, act, rew) -> torch.Tensor:
+        """One path ``[B, T, 1]`` per episode from the current model's exact grid posterior (backward
+        sampling on the global torch RNG, which checkpoints carry), spread uniformly within its cell."""
+        grid = latent_grid(self.model, 241)
+        log_p0, P, log_e = model_on_grid(self.model, grid, obs.double(), act, None if rew is None else rew.double())
+        cells = sample_paths(forward(log_p0, P, log_e, act)[1], P, act)
+        h = float(grid[1] - grid[0])
+        return (grid[cells] + h * (torch.rand(cells.shape, dtype=grid.dtype) - 0.5)).to(obs.dtype)[..., None]
+
+    def _guide_path_loss(self, paths, obs, act, rew, n_total: int) -> torch.Tensor:
+        """The amortised guide's loss on exact paths, ``-log q`` summed and scaled like the ELBO's plate."""
+        pyro.module("delip_guide", self.guide)  # its parameters join the SVI step's
+        r = rew if self.guide.config.reward_input else None
+        return -(n_total / act.shape[0]) * self.guide.log_prob(paths, obs, act, r).sum()
 
     def _guide_fn_no_grad(self, *args, **kwargs):
         """The guide without gradients: the sleep objective trains it, the ELBO only needs its states."""
