@@ -236,6 +236,8 @@ def test_the_schedule_follows_the_start_unless_given():
     assert (given.model_held_until, given.clamp_until, given.transition_clamp_until, given.annealing_epochs) == (2, 3, 7, 5)
     assert given.transition_held_until == max(2, TrainConfig().freeze_transition_epochs)
     assert "model held: epochs 1-2" in given.describe()
+    assert (grid.lr, rand.lr, resolve_schedule(TrainConfig(lr=1e-2), "grid-em").lr) == (3e-4, 3e-3, 1e-2)
+    assert grid.describe().endswith("lr 0.0003")
 
 
 def test_a_falling_elbo_with_a_falling_likelihood_stops_and_keeps_the_last_good_checkpoint(tmp_path):

@@ -38,6 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     _help(p, "max_epochs", f"(default: {defaults.max_epochs})")
     _help(p, "max_steps", f"(default: {defaults.max_steps} when no limit is given; 0, none, when --max-epochs or --time-budget-s is)")
     _help(p, "time_budget_s", "(default: 0, none)")
+    _help(p, "lr", "(default: by the start: 3e-4 after --init-method grid-em, 3e-3 after random and for --mode rewards-only)")
     add_dataclass_arguments(p, ModelConfig, prefix="model", title="generative model")
     add_dataclass_arguments(p, GuideConfig, prefix="guide", title="guide")
     add_dataclass_arguments(p, InitConfig, prefix="init", title="start (random, or from a grid-EM fit)")

@@ -61,7 +61,10 @@ class TrainConfig:
     time_budget_s: float = 0.0  # wall-clock budget in seconds (a safety net: it makes results load-dependent); 0: none
     batch_size: int = 100
     n_bins: int = 5  # balanced mini-batches over return bins (the paper's sampler)
-    lr: float = 3e-3
+    # Adam's step size. None: by the start, as resolve_schedule says: 3e-4 after a grid-em start (at 3e-3
+    # joint SVI bent the start's geometry within 72 steps on 3 seeds of 5, docs/findings.md#seeds-2-4-the-doors-go-in-the-first-epoch),
+    # 3e-3 after a random one and for Rewards-Only
+    lr: float | None = None
     beta1: float = 0.9
     beta2: float = 0.999
     clip_norm: float = 10.0  # ClippedAdam's gradient-norm clip; 0: plain Adam, no clipping
@@ -157,8 +160,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.temper_start <= 1:
             raise ValueError(f"temper_start must be in (0, 1], got {self.temper_start}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.lr is not None and not self.lr > 0:
+            raise ValueError(f"lr must be > 0 or None (by the start), got {self.lr}")
         if not 0 < self.holdout_fraction < 1:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
 
@@ -187,6 +190,7 @@ class Schedule:
     clamp_until: int
     transition_clamp_until: int
     annealing_epochs: int
+    lr: float
 
     def describe(self) -> str:
         """One line for the training log: which parts train, and which variances are clamped, when."""
@@ -195,7 +199,7 @@ class Schedule:
 
         return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; "
                 f"variances clamped: {span(self.clamp_until)}; transition's variance clamped: {span(self.transition_clamp_until)}; "
-                f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch")
+                f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch; lr {self.lr:g}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -216,6 +220,7 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
         clamp_until=clamp,
         transition_clamp_until=pick(config.transition_clamp_epochs, 0, clamp),
         annealing_epochs=pick(config.annealing_epochs, 0, 20),
+        lr=pick(config.lr, 3e-4, 3e-3),
     )
 
 
@@ -450,7 +455,7 @@ class Trainer:
     def _make_optim(self):
         """Pyro's ClippedAdam (plain Adam with ``clip_norm`` 0) with the configured settings."""
         c = self.config
-        args = {"lr": c.lr, "betas": (c.beta1, c.beta2), "weight_decay": c.weight_decay}
+        args = {"lr": self.schedule.lr, "betas": (c.beta1, c.beta2), "weight_decay": c.weight_decay}
         if c.clip_norm > 0:
             return ClippedAdam(dict(args, clip_norm=c.clip_norm, lrd=c.lr_decay))
         return Adam(args)
