@@ -131,3 +131,25 @@ def embed_in_first_coordinate(model, latent_dim: int):
     big.requires_grad_(False)
     big.train(False)
     return big
+
+
+def reward_free_reference_checkpoint(path, data: TrajectoryDataset, seed: int = 0, batch_size: int | None = None):
+    """A Rewards-Only start at ``path``: a reward-free (mode pretrain) checkpoint of a 1-D model whose
+    environment is known-good (:func:`fit_reference_model` on ``data``, which must hold rewards and
+    positions) and whose reward net is fresh, as after pretraining; its guide had one epoch. Returns
+    the model. ``batch_size`` of the guide's epoch: default, every episode in one batch."""
+    from .inference.guide import GuideConfig
+    from .inference.init.start import InitConfig
+    from .inference.model import ModelConfig
+    from .inference.training import TrainConfig, Trainer
+
+    tr = Trainer(data.without_rewards(), path, seed=seed, model_config=ModelConfig(hidden_dim=32), guide_config=GuideConfig(combiner_hidden=16),
+                 config=TrainConfig(mode="pretrain", max_epochs=1, batch_size=batch_size or data.n_episodes), progress=False,
+                 init_config=InitConfig(method="random"), force=True)
+    tr.run()
+    fit_reference_model(tr.model, data, seed=seed)
+    for m in tr.model.reward.modules():
+        if hasattr(m, "reset_parameters"):
+            m.reset_parameters()
+    tr.save()
+    return tr.model

@@ -15,28 +15,11 @@ from pathlib import Path
 
 from delip_pyro.data import collect_random
 from delip_pyro.diagnostics.quality import DiagnosticConfig, evaluate_model
-from delip_pyro.inference.guide import GuideConfig
-from delip_pyro.inference.init.start import InitConfig
 from delip_pyro.inference.loading import load_model_and_guide
-from delip_pyro.inference.model import ModelConfig
 from delip_pyro.inference.training import TrainConfig, Trainer
-from delip_pyro.testing import fit_reference_model
+from delip_pyro.testing import reward_free_reference_checkpoint
 
 ARMS = {"guide": {"reward_states": "guide"}, "posterior, reward-free": {"reward_redraw_steps": 0}, "posterior, redrawn": {}}
-
-
-def pretrained(out: Path) -> Path:
-    """A reward-free checkpoint with a known-good environment model and a fresh reward net."""
-    data = collect_random(300, seed=0, n_steps=100)
-    tr = Trainer(data.without_rewards(), out / "pre.pt", seed=0, model_config=ModelConfig(hidden_dim=32), guide_config=GuideConfig(combiner_hidden=16),
-                 config=TrainConfig(mode="pretrain", max_epochs=1, batch_size=100), progress=False, init_config=InitConfig(method="random"), force=True)
-    tr.run()
-    fit_reference_model(tr.model, data)
-    for m in tr.model.reward.modules():
-        if hasattr(m, "reset_parameters"):
-            m.reset_parameters()
-    tr.save()
-    return out / "pre.pt"
 
 
 def main(argv=None) -> int:
@@ -46,7 +29,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    pre = pretrained(out)
+    pre = out / "pre.pt"
+    reward_free_reference_checkpoint(pre, collect_random(300, seed=0, n_steps=100), batch_size=100)
     held = collect_random(200, seed=99, n_steps=100)
     for n in args.sizes:
         rewarded = collect_random(n, seed=7, n_steps=100)

@@ -8,13 +8,12 @@ from delip_pyro.checkpoint import load_checkpoint
 from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.diagnostics.alignment import align
 from delip_pyro.diagnostics.quality import DiagnosticConfig, evaluate_model, exact_state_means
-from delip_pyro.inference.guide import GuideConfig
 from delip_pyro.inference.init.start import InitConfig
 from delip_pyro.inference.loading import load_model_and_guide
 from delip_pyro.inference.model import ModelConfig
 from delip_pyro.inference.reward_states import PathGuide, heldout_score, posterior_paths
 from delip_pyro.inference.training import TrainConfig, Trainer
-from delip_pyro.testing import embed_in_first_coordinate, fit_reference_model
+from delip_pyro.testing import embed_in_first_coordinate, reward_free_reference_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -22,16 +21,7 @@ def pretrained(tmp_path_factory):
     """A reward-free checkpoint whose environment model is known-good and whose reward net is
     untrained (as after pretraining), and its guide barely trained."""
     path = tmp_path_factory.mktemp("pre") / "pre.pt"
-    data = collect_random(300, seed=0, n_steps=100)
-    tr = Trainer(data.without_rewards(), path, seed=0, model_config=ModelConfig(hidden_dim=32), guide_config=GuideConfig(combiner_hidden=16),
-                 config=TrainConfig(mode="pretrain", max_epochs=1, batch_size=300), progress=False, init_config=InitConfig(method="random"))
-    tr.run()
-    fit_reference_model(tr.model, data)
-    for m in tr.model.reward.modules():
-        if hasattr(m, "reset_parameters"):
-            m.reset_parameters()
-    tr.save()
-    return path, tr.model
+    return path, reward_free_reference_checkpoint(path, collect_random(300, seed=0, n_steps=100))
 
 
 def test_the_paths_are_draws_from_the_exact_posterior(pretrained):

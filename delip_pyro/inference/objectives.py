@@ -46,25 +46,31 @@ def wake_sleep_svi(model_fn: Callable, guide_fn: Callable, optim, sleep_loss: Ca
     return SVI(model_fn, guide_fn, optim, loss=elbo.differentiable_loss, loss_and_grads=loss_and_grads)
 
 
+def point_mass_guide(states: torch.Tensor, index: torch.Tensor, n_total: int | None = None, annealing=1.0) -> None:
+    """A guide's Pyro program that puts the model's latent sites ``s_1 .. s_T`` at ``states [B, T, D]``
+    (point masses, so ``log q`` is 0) for the batch ``index [B]`` among ``n_total`` trajectories."""
+    import pyro
+    import pyro.distributions as dist
+    from pyro import poutine
+
+    with pyro.plate("trajectories", n_total or len(index), subsample=index):
+        for t in pyro.markov(range(states.shape[1])):
+            with poutine.scale(scale=annealing):
+                pyro.sample(f"s_{t + 1}", dist.Delta(states[:, t]).to_event(1))
+
+
 def exact_posterior_svi(model_fn: Callable, optim, draw_paths: Callable, guide_loss: Callable) -> SVI:
     """SVI whose ELBO takes, as its guide, a point mass at paths drawn from the model's exact
     posterior (``draw_paths(obs, act, rew) -> [B, T, D]``, no gradient), so that the model's gradient is
     that of its exact log-likelihood (Fisher's identity: stochastic EM through ``Trace_ELBO``); each
     step also backpropagates ``guide_loss(paths, obs, act, rew, n_total)``, the amortised guide's."""
-    import pyro
-    import pyro.distributions as dist
-    from pyro import poutine
-
     elbo = Trace_ELBO()
 
     def loss_and_grads(model, guide, obs, act, index, annealing, temper, rew=None, *, n_total):
         paths = draw_paths(obs, act, rew)
 
         def at_paths(*args, **kwargs):
-            with pyro.plate("trajectories", n_total, subsample=index):
-                for t in pyro.markov(range(act.shape[1])):
-                    with poutine.scale(scale=annealing):
-                        pyro.sample(f"s_{t + 1}", dist.Delta(paths[:, t]).to_event(1))
+            point_mass_guide(paths, index, n_total, annealing)
 
         loss = elbo.differentiable_loss(model, at_paths, obs, act, index, annealing, temper, rew, n_total=n_total)
         (loss + guide_loss(paths, obs, act, rew, n_total)).backward()

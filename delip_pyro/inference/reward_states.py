@@ -16,6 +16,7 @@ import torch
 
 from .init.exact_guide import latent_grid
 from .init.grid_hmm import forward, model_on_grid, sample_paths
+from .objectives import point_mass_guide
 from .smoother import particle_smoother
 
 
@@ -66,17 +67,8 @@ class PathGuide:
 
     def guide(self, observations, actions, rewards=None, index=None, n_total=None, annealing=1.0, **_):
         """The guide's Pyro program on a batch (the arguments of ``DelipModel.model``); no parameters."""
-        import pyro
-        import pyro.distributions as dist
-        from pyro import poutine
-
-        B, T = actions.shape
-        index = torch.arange(B, device=actions.device) if index is None else index
-        s = self.states(index)
-        with pyro.plate("trajectories", n_total or B, subsample=index):
-            for t in pyro.markov(range(T)):
-                with poutine.scale(scale=annealing):
-                    pyro.sample(f"s_{t + 1}", dist.Delta(s[:, t]).to_event(1))
+        index = torch.arange(actions.shape[0], device=actions.device) if index is None else index
+        point_mass_guide(self.states(index), index, n_total, annealing)
 
 
 @torch.no_grad()
