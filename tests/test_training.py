@@ -316,3 +316,5 @@ def test_exact_model_states_follow_the_exact_likelihoods_gradient(data, tmp_path
         TrainConfig(model_states="smc")
     with pytest.raises(ValueError, match="model_states 'exact' needs"):
         TrainConfig(model_states="exact", guide_objective="sleep")
+    with pytest.raises(TrainingError, match="needs a 1-D latent"):  # before the start's work
+        Trainer(data, tmp_path / "d2.pt", seed=0, model_config=ModelConfig(latent_dim=2), config=TrainConfig(model_states="exact"), progress=False)

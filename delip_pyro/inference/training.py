@@ -348,6 +348,8 @@ class Trainer:
                                 f"the data of one with {data.obs_dim} and {data.n_actions}")
         if pre is not None:
             _check_pretrained(pre, pretrained, data)
+        if self.config.model_states == "exact" and model_config.latent_dim != 1:
+            raise TrainingError("--model-states exact needs a 1-D latent (an exact grid posterior)")
         self.model_config, self.guide_config = model_config, guide_config
         self.init_config, self.grid_config = init_config or InitConfig(), grid_config or GridEMConfig()
         if self.config.mode == "rewards-only":  # the pretrained model is the start
@@ -464,8 +466,6 @@ class Trainer:
         """SVI on the ELBO, or (``guide_objective`` sleep or both) the wake-sleep objective."""
         c = self.config
         if c.model_states == "exact" and c.mode != "rewards-only":
-            if self.model.latent_dim != 1:
-                raise TrainingError("--model-states exact needs a 1-D latent (an exact grid posterior)")
             return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, self._guide_path_loss)
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
