@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 
 from .init.exact_guide import latent_grid
-from .init.grid_hmm import forward, model_on_grid, sample_paths
+from .init.grid_hmm import posterior_cells
 from .objectives import point_mass_guide
 from .smoother import particle_smoother
 
@@ -40,9 +40,7 @@ def posterior_paths(
     out = []
     for i in range(0, len(act), chunk):
         sl = slice(i, i + chunk)
-        log_p0, P, log_e = model_on_grid(model, grid, obs[sl].double(), act[sl], None if rew is None else rew[sl].double())
-        alpha = forward(log_p0, P, log_e, act[sl])[1]
-        cells = torch.stack([sample_paths(alpha, P, act[sl], gen) for _ in range(n_paths)], 1)  # [n, M, T]
+        cells = posterior_cells(model, grid, obs[sl], act[sl], None if rew is None else rew[sl], n_paths, gen)  # [n, M, T]
         out.append(grid.float()[cells] + h * (torch.rand(cells.shape, generator=gen) - 0.5))
     return torch.cat(out)[..., None].to(obs.device)
 

@@ -31,7 +31,7 @@ from .init.exact_guide import exact_log_likelihood, latent_grid
 from .init.start import InitConfig, InitializationError, initialize_from_grid_em
 from .loading import CHECKPOINT_KIND, build
 from .model import ModelConfig
-from .init.grid_hmm import forward, model_on_grid, sample_paths
+from .init.grid_hmm import posterior_cells
 from .objectives import elbo_svi, evaluate_elbo, exact_posterior_svi, ramp, sleep_term, wake_sleep_svi
 from .reward_states import PathGuide, heldout_score, posterior_paths
 
@@ -491,8 +491,7 @@ class Trainer:
         """One path ``[B, T, 1]`` per episode from the current model's exact grid posterior (backward
         sampling on the global torch RNG, which checkpoints carry), spread uniformly within its cell."""
         grid = latent_grid(self.model, 241)
-        log_p0, P, log_e = model_on_grid(self.model, grid, obs.double(), act, None if rew is None else rew.double())
-        cells = sample_paths(forward(log_p0, P, log_e, act)[1], P, act)
+        cells = posterior_cells(self.model, grid, obs, act, rew, 1)[:, 0]
         h = float(grid[1] - grid[0])
         return (grid[cells] + h * (torch.rand(cells.shape, dtype=grid.dtype) - 0.5)).to(obs.dtype)[..., None]
 

@@ -143,3 +143,14 @@ def sample_paths(alpha: torch.Tensor, P: torch.Tensor, act: torch.Tensor, genera
         w = alpha[:, t] * P[act[:, t], :, idx[:, t + 1]]  # p(s_t | o_{<=t}) p(s_{t+1} | s_t, a_t)
         idx[:, t] = torch.multinomial(w + 1e-30, 1, generator=generator)[:, 0]
     return idx
+
+
+@torch.no_grad()
+def posterior_cells(model, grid: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor | None, n_paths: int,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+    """``n_paths`` grid paths ``[B, n_paths, T]`` (cell indices) per episode from ``model``'s exact
+    posterior on ``grid``: :func:`model_on_grid`, :func:`forward`, then :func:`sample_paths` (``generator``
+    None: torch's global one)."""
+    log_p0, P, log_e = model_on_grid(model, grid, obs.double(), act, None if rew is None else rew.double())
+    alpha = forward(log_p0, P, log_e, act)[1]
+    return torch.stack([sample_paths(alpha, P, act, generator) for _ in range(n_paths)], 1)
