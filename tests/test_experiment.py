@@ -39,6 +39,8 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
 def test_presets_and_bad_settings():
     quick = preset("quick")
     assert quick.seeds == (0,) and max(quick.train_episodes) <= 8000
+    # every variant, and the paper's reward-free pretraining
+    assert set(quick.variants) == {"full-env", "rewards-only", "changed-reward"} and quick.pretrain_episodes == 8000
     assert ExperimentConfig().simulations == 2000 and ExperimentConfig().eval_episodes == 100
     with pytest.raises(ValueError, match="unknown methods"):
         ExperimentConfig(methods=("delip", "ppo"))

@@ -81,21 +81,22 @@ class ExperimentConfig:
 PRESETS: dict[str, dict] = {
     # the paper's protocol: every size, 3 seeds, 100 evaluation episodes, 2,000 simulations
     "paper": {"variants": ("full-env", "rewards-only", "changed-reward")},
-    # within 45 minutes on a 2-core machine: few sizes, one seed, short training, cheaper planning
-    # (its results: docs/findings.md#the-quick-experiment)
+    # every variant on few sizes and one seed, the paper's 8,000 pretraining episodes, short
+    # training and cheaper planning (its cost and results: docs/findings.md#the-quick-experiment)
     "quick": {
-        "variants": ("full-env", "rewards-only"),
+        "variants": ("full-env", "rewards-only", "changed-reward"),
         "train_episodes": (50, 400, 3200),
         "seeds": (0,),
         "eval_episodes": 20,
-        "pretrain_episodes": 2000,
+        "pretrain_episodes": 8000,
         "simulations": 500,
         "particles": 500,
         "delip_max_epochs": 1000,
         "delip_max_steps": 1000,
-        "delip_pretrain_max_steps": 2000,
-        "delip_time_budget_s": 600.0,  # safety nets only: the step limits end training first
-        "delip_pretrain_time_budget_s": 900.0,
+        # the default training's length on 8,000 episodes (docs/findings.md#the-default-at-lr-3e-4)
+        "delip_pretrain_max_steps": 432,
+        "delip_time_budget_s": 1800.0,  # safety nets only: the step limits end training first
+        "delip_pretrain_time_budget_s": 3600.0,
         "drqn_max_epochs": 1500,
         "drqn_pretrain_max_epochs": 1500,
         "drqn_time_limit_s": 600.0,
