@@ -13,6 +13,10 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
     out = tmp_path / "sweep"
     args = ["--preset", "tiny", "--out", str(out), "--no-progress", "--exp-eval-episodes", "2"]
     assert main(args) == 0
+    lines = [x for x in capsys.readouterr().out.splitlines() if x.startswith("cell ")]
+    # one progress line per finished cell, counting down to the last
+    assert len(lines) == 12 and lines[-1].startswith("cell 12/12 ") and "0 left, about 0 min to go" in lines[-1]
+    assert all("return " in x for x in lines)
     for name in ("results.jsonl", "summary.csv", "return_regret.png", "sweep.json"):
         assert (out / name).exists(), name
     records = read_results(out / "results.jsonl")
@@ -34,6 +38,24 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     assert main(args) == 2
     assert "pass --resume to continue it" in capsys.readouterr().err
+
+
+def test_status_says_what_a_sweep_has_left_and_runs_nothing(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(["--preset", "tiny", "--out", str(out), "--no-progress", "--exp-eval-episodes", "2", "--exp-methods", "oracle", "random"]) == 0
+    assert main(["--status", str(out)]) == 0
+    assert "4 of 4 cells finished, 0 left" in capsys.readouterr().out
+    # an interrupted sweep: the last record lost
+    results = out / "results.jsonl"
+    records = results.read_text().splitlines()
+    results.write_text("\n".join(records[:-1]) + "\n")
+    lost = json.loads(records[-1])["cell_id"]
+    assert main(["--status", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "3 of 4 cells finished, 1 left" in text and f"left: {lost}" in text and "time left: about" in text
+    assert len(results.read_text().splitlines()) == 3  # nothing ran
+    assert main(["--status", str(tmp_path / "nothing")]) == 2
+    assert "no sweep.json" in capsys.readouterr().err
 
 
 def test_presets_and_bad_settings():

@@ -11,14 +11,15 @@ from pathlib import Path
 from ..config import add_dataclass_arguments
 from ..experiments.methods import PRESETS, REGISTRY, ExperimentConfig, preset
 from ..experiments.sweep import plan_cells, run_sweep
-from . import check_writable_folder
+from . import CommandError, check_writable_folder
 from . import main as cli_main
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``delip experiment``: preset, output folder, seed, backend, and overrides of every sweep setting."""
     p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="starting settings (default: quick)")
-    p.add_argument("--out", required=True, help="the sweep's folder (results.jsonl, summary.csv, figures)")
+    p.add_argument("--out", help="the sweep's folder (results.jsonl, summary.csv, figures)")
+    p.add_argument("--status", metavar="OUT", help="summarise the sweep in folder OUT (cells finished, failed, left, time left) and run nothing")
     p.add_argument("--seed", type=int, default=None, help="run this one seed (overrides --exp-seeds)")
     p.add_argument("--resume", action="store_true", help="continue a sweep in --out: finished cells are kept")
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="local process pool or a Ray cluster")
@@ -45,7 +46,15 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the sweep's unfinished cells, then print where its results, summary and figure are."""
+    """Run the sweep's unfinished cells, then print where its results, summary and figure are
+    (with ``--status``: only say where the sweep stands)."""
+    if args.status is not None:
+        from ..experiments.status import format_status, sweep_status
+
+        print(format_status(sweep_status(args.status)))  # a folder with no sweep: a ValueError, one line
+        return 0
+    if args.out is None:
+        raise CommandError("--out is required (the sweep's folder), or --status OUT to summarise one")
     check_writable_folder(args.out)
     config = config_from_args(args)
     cells = plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
@@ -53,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"sweep: {len(cells)} cells ({args.preset} preset), {workers} workers, backend {args.backend} -> {args.out}")
     outcome = run_sweep(
         config, cells, REGISTRY, args.out, resume=args.resume, backend=args.backend, workers=workers,
-        ray_address=args.ray_address, progress=not args.no_progress,
+        ray_address=args.ray_address, progress=not args.no_progress, log=lambda line: print(line, flush=True),
     )
     out = Path(args.out)
     print(f"ran {outcome.ran} cells, kept {outcome.skipped} finished ones, {len(outcome.failed)} failed")

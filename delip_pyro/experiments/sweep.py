@@ -164,6 +164,23 @@ class _Executor:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
 
+def cell_line(record: dict, finished: int, total: int, left: int, seconds_per_cell: float) -> str:
+    """One progress line for a finished cell: its return (or error), time, the cells left and the
+    time to finish at ``seconds_per_cell`` (the sweep's pace so far, workers included)."""
+    if record.get("status") == "ok":
+        what = f"return {record.get('mean_return', float('nan')):.2f} +- {record.get('stderr_return', float('nan')):.2f}"
+    else:
+        what = f"FAILED ({record.get('error', '?').splitlines()[0][:120]})"
+    eta = left * seconds_per_cell
+    return (f"cell {finished}/{total} {record['cell_id']}: {what}, {record.get('wall_seconds', 0):.0f} s; "
+            f"{left} left, about {_duration(eta)} to go")
+
+
+def _duration(seconds: float) -> str:
+    minutes = round(seconds / 60)
+    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{minutes} min"
+
+
 @dataclass
 class SweepOutcome:
     out_dir: Path
@@ -184,11 +201,14 @@ def run_sweep(
     workers: int = 1,
     ray_address: str | None = None,
     progress: bool = True,
+    log: Callable[[str], None] | None = None,
 ) -> SweepOutcome:
     """Run every cell not yet finished in ``out_dir/results.jsonl``; then summarise and plot.
 
     A new sweep refuses an ``out_dir`` that already holds results unless ``resume`` is set:
-    finished cells are never recomputed, failed ones are tried again.
+    finished cells are never recomputed, failed ones are tried again. ``log`` gets one line per
+    built dependency and per finished cell (its return, time, the cells left and an estimate of
+    the time to finish).
     """
     out = Path(out_dir)
     results_path = out / "results.jsonl"
@@ -221,12 +241,15 @@ def run_sweep(
         if missing:
             shared.mkdir(parents=True, exist_ok=True)
             bar = tqdm(total=len(missing), desc="shared pretraining", disable=not progress)
+            t_deps = time.time()
             for key, err in executor.map_unordered(
                 _build_dependency, [(d, config, str(dep_path[d.key])) for d in missing]
             ):
                 if err:
                     dep_errors[key] = err
                 bar.update(1)
+                if log:
+                    log(f"shared {key}: {'FAILED' if err else 'built'} after {time.time() - t_deps:.0f} s")
             bar.close()
         runnable, records_now = [], []
         for c in todo:
@@ -252,11 +275,14 @@ def run_sweep(
                 for c in runnable
             ]
             bar = tqdm(total=len(args), desc="cells", disable=not progress)
+            t_cells = time.time()
             for record in executor.map_unordered(_execute_cell, args):
                 append(record)
                 ran += 1
                 if record["status"] != "ok":
                     failed.append(record["cell_id"])
+                if log:
+                    log(cell_line(record, skipped + ran, len(cells), len(args) - ran, (time.time() - t_cells) / ran))
                 bar.set_postfix_str(record["cell_id"])
                 bar.update(1)
             bar.close()

@@ -1,0 +1,80 @@
+"""What a sweep's folder holds, read without running anything: ``delip experiment --status OUT``."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from .methods import REGISTRY, ExperimentConfig
+from .summary import read_results
+from .sweep import DONE_MARKER, plan_cells, resolve
+
+
+class SweepStatusError(ValueError):
+    """The folder is not a sweep's; the message says why."""
+
+
+def _config(out: Path) -> ExperimentConfig:
+    path = out / "sweep.json"
+    if not path.exists():
+        raise SweepStatusError(f"{out}: no sweep.json, so no sweep has started in this folder")
+    saved = json.loads(path.read_text())["config"]
+    return ExperimentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})
+
+
+def sweep_status(out_dir: str | os.PathLike) -> dict:
+    """Cells planned, finished, failed and left; shared builds done and missing; the mean wall
+    seconds per (variant, method) of the finished cells, and from them the time left at the
+    sweep's ``workers`` (cells of a kind not yet timed count at the mean of every finished cell)."""
+    out = Path(out_dir)
+    config = _config(out)
+    cells = plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
+    latest = {r["cell_id"]: r for r in read_results(out / "results.jsonl")}
+    ok = {k for k, r in latest.items() if r.get("status") == "ok"}
+    failed = sorted(k for k, r in latest.items() if r.get("status") != "ok" and k in {c.cell_id for c in cells})
+    left = [c for c in cells if c.cell_id not in ok]
+    seconds = defaultdict(list)
+    for r in latest.values():
+        if r.get("status") == "ok" and "wall_seconds" in r:
+            seconds[(r["variant"], r["method"])].append(float(r["wall_seconds"]))
+    every = [s for v in seconds.values() for s in v]
+    mean = {k: float(np.mean(v)) for k, v in seconds.items()}
+    fallback = float(np.mean(every)) if every else None
+    todo_seconds = [mean.get((c.variant, c.method), fallback) for c in left]
+    deps = {}
+    for c in cells:
+        spec = REGISTRY[c.method]
+        for d in resolve(spec.needs)(c, config) if spec.needs else []:
+            deps[d.key] = (out / "shared" / d.key / DONE_MARKER).exists()
+    return {
+        "out": str(out),
+        "cells": len(cells),
+        "finished": len([c for c in cells if c.cell_id in ok]),
+        "failed": failed,
+        "left": [c.cell_id for c in left],
+        "shared_built": sorted(k for k, v in deps.items() if v),
+        "shared_missing": sorted(k for k, v in deps.items() if not v),
+        "mean_wall_seconds": {f"{v}/{m}": round(s, 1) for (v, m), s in sorted(mean.items())},
+        "seconds_left": None if None in todo_seconds else round(sum(todo_seconds) / max(1, min(config.workers, os.cpu_count() or 1)), 1),
+    }
+
+
+def format_status(status: dict) -> str:
+    """The status as a few lines for a terminal."""
+    lines = [f"{status['out']}: {status['finished']} of {status['cells']} cells finished, "
+             f"{len(status['left'])} left ({len(status['failed'])} of them failed before)"]
+    if status["shared_missing"]:
+        lines.append(f"shared builds missing: {', '.join(status['shared_missing'])} (not in the time estimate)")
+    if status["left"]:
+        eta = status["seconds_left"]
+        lines.append("time left: " + ("unknown (no cell has finished yet)" if eta is None else f"about {eta / 60:.0f} min at the finished cells' pace"))
+        lines.append("left: " + ", ".join(status["left"]))
+    for cell_id in status["failed"]:
+        lines.append(f"failed: {cell_id}")
+    for kind, s in status["mean_wall_seconds"].items():
+        lines.append(f"  {kind}: {s:.0f} s a cell")
+    return "\n".join(lines)
