@@ -2,6 +2,7 @@
 
 import math
 
+import pyro
 import pytest
 import torch
 
@@ -318,3 +319,16 @@ def test_exact_model_states_follow_the_exact_likelihoods_gradient(data, tmp_path
         TrainConfig(model_states="exact", guide_objective="sleep")
     with pytest.raises(TrainingError, match="needs a 1-D latent"):  # before the start's work
         Trainer(data, tmp_path / "d2.pt", seed=0, model_config=ModelConfig(latent_dim=2), config=TrainConfig(model_states="exact"), progress=False)
+
+
+def test_the_guide_can_learn_at_its_own_step_size(data, tmp_path):
+    tr = _trainer(data, tmp_path / "m.pt", lr=1e-3, guide_lr=1e-2, max_epochs=1)
+    tr.run()
+    store = pyro.get_param_store()
+    lrs = {store.param_name(p): o.param_groups[0]["lr"] for p, o in tr.optim.optim_objs.items()}
+    guide = {n: lr for n, lr in lrs.items() if n.startswith("delip_guide")}
+    model = {n: lr for n, lr in lrs.items() if n.startswith("delip_model")}
+    assert guide and model and set(guide.values()) == {1e-2} and set(model.values()) == {1e-3}
+    assert "lr 0.001, the guide's 0.01" in tr.schedule.describe()
+    with pytest.raises(ValueError, match="guide_lr must be > 0"):
+        TrainConfig(guide_lr=0.0)

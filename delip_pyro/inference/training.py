@@ -65,6 +65,7 @@ class TrainConfig:
     # joint SVI bent the start's geometry within 72 steps on 3 seeds of 5, docs/findings.md#seeds-2-4-the-doors-go-in-the-first-epoch),
     # 3e-3 after a random one and for Rewards-Only
     lr: float | None = None
+    guide_lr: float | None = None  # the guide's step size (None: lr); a faster guide can follow a sharpening model
     beta1: float = 0.9
     beta2: float = 0.999
     clip_norm: float = 10.0  # ClippedAdam's gradient-norm clip; 0: plain Adam, no clipping
@@ -162,6 +163,8 @@ class TrainConfig:
             raise ValueError(f"temper_start must be in (0, 1], got {self.temper_start}")
         if self.lr is not None and not self.lr > 0:
             raise ValueError(f"lr must be > 0 or None (by the start), got {self.lr}")
+        if self.guide_lr is not None and not self.guide_lr > 0:
+            raise ValueError(f"guide_lr must be > 0 or None (the model's lr), got {self.guide_lr}")
         if not 0 < self.holdout_fraction < 1:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
 
@@ -191,6 +194,7 @@ class Schedule:
     transition_clamp_until: int
     annealing_epochs: int
     lr: float
+    guide_lr: float | None = None  # None: lr
 
     def describe(self) -> str:
         """One line for the training log: which parts train, and which variances are clamped, when."""
@@ -199,7 +203,8 @@ class Schedule:
 
         return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; "
                 f"variances clamped: {span(self.clamp_until)}; transition's variance clamped: {span(self.transition_clamp_until)}; "
-                f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch; lr {self.lr:g}")
+                f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch; lr {self.lr:g}"
+                + ("" if self.guide_lr is None else f", the guide's {self.guide_lr:g}"))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -221,6 +226,7 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
         transition_clamp_until=pick(config.transition_clamp_epochs, 0, clamp),
         annealing_epochs=pick(config.annealing_epochs, 0, 20),
         lr=pick(config.lr, 3e-4, 3e-3),
+        guide_lr=config.guide_lr,
     )
 
 
@@ -459,8 +465,11 @@ class Trainer:
         c = self.config
         args = {"lr": self.schedule.lr, "betas": (c.beta1, c.beta2), "weight_decay": c.weight_decay}
         if c.clip_norm > 0:
-            return ClippedAdam(dict(args, clip_norm=c.clip_norm, lrd=c.lr_decay))
-        return Adam(args)
+            args = dict(args, clip_norm=c.clip_norm, lrd=c.lr_decay)
+        guide_lr = self.schedule.guide_lr
+        # per parameter: the guide's (pyro.module "delip_guide") at its own step size
+        per_param = args if guide_lr is None else (lambda name: dict(args, lr=guide_lr) if name.startswith("delip_guide") else args)
+        return ClippedAdam(per_param) if c.clip_norm > 0 else Adam(per_param)
 
     def _make_svi(self):
         """SVI on the ELBO, or (``guide_objective`` sleep or both) the wake-sleep objective."""
