@@ -4,6 +4,7 @@ diagnostic (doors, the model's exact R^2, the guide's, ELBO and exact log-likeli
 Prints one JSON line per (variant, epoch).
 
     python research/probe_svi_drift.py --seed 2 --variants joint clamp_all lr1e-3 iwae4 --epochs 2 --out runs/drift
+    python research/probe_svi_drift.py --seed 0 --layout second --variants joint --epochs 6 --out runs/drift_second
 
 Measured: docs/findings.md#does-joint-svi-keep-the-model.
 """
@@ -18,6 +19,8 @@ from pathlib import Path
 
 from delip_pyro.data import collect_random
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model
+from delip_pyro.envs import DoorsConfig
+from delip_pyro.inference.init.grid_em import GridEMConfig
 from delip_pyro.inference.loading import load_model_and_guide
 from delip_pyro.inference.training import TrainConfig, Trainer
 
@@ -31,6 +34,8 @@ VARIANTS = {
     "exact": {"model_states": "exact"},
     "exact_lr3e-4": {"model_states": "exact", "lr": 3e-4},
     "lr3e-4": {"lr": 3e-4},
+    "guide_lr3e-3": {"lr": 3e-4, "guide_lr": 3e-3},
+    "guide_lr1e-3": {"lr": 3e-4, "guide_lr": 1e-3},
 }
 
 
@@ -49,15 +54,19 @@ def main(argv=None) -> int:
     p.add_argument("--variants", nargs="+", default=["joint", "clamp_all", "lr1e-3", "iwae4"], choices=sorted(VARIANTS))
     p.add_argument("--epochs", type=int, default=2)
     p.add_argument("--out", default="runs/drift")
+    p.add_argument("--layout", choices=("task", "second"), default="task", help="the task's doors, or doors at -9, -2, 5, 10 with the goal at index 3")
+    p.add_argument("--grid", default="{}", help="JSON of GridEMConfig overrides (the start)")
     args = p.parse_args(argv)
+    env = DoorsConfig() if args.layout == "task" else DoorsConfig(doors=(-9.0, -2.0, 5.0, 10.0), goal_door=3)
+    grid = GridEMConfig(**json.loads(args.grid))
     warnings.filterwarnings("ignore")
     out = Path(args.out) / f"s{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
-    data = collect_random(8000, seed=args.seed)
-    held = collect_random(300, seed=HELDOUT_SEED_OFFSET + args.seed)
+    data = collect_random(8000, seed=args.seed, config=env)
+    held = collect_random(300, seed=HELDOUT_SEED_OFFSET + args.seed, config=env)
     start = out / "start.pt"
     if not start.exists():  # the start alone: delip train's, saved before any SVI step
-        Trainer(data, out / "partial.pt", args.seed, progress=False, force=True).save()
+        Trainer(data, out / "partial.pt", args.seed, progress=False, force=True, grid_config=grid).save()
         shutil.move(out / "partial.pt", start)
     print(json.dumps({"seed": args.seed, "variant": "start", "epoch": 0, **judge(start, held, args.seed)}), flush=True)
     for v in args.variants:

@@ -2,6 +2,7 @@
 
 import argparse
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -75,6 +76,8 @@ def test_config_rejects_bad_settings_by_name():
         GridEMConfig(landmark_persistence=0.0)
     with pytest.raises(GridEMError, match="landmark_min_steps must be >= 1"):
         GridEMConfig(landmark_min_steps=0)
+    with pytest.raises(GridEMError, match=r"landmark_span must be in \[0, 1\)"):
+        GridEMConfig(landmark_span=1.0)
     with pytest.raises(GridEMError, match="start must be"):
         GridEMConfig(start="middle")
     with pytest.raises(GridEMError, match=r"walls_at \(41\) is past the last iteration \(iters 2\)"):
@@ -102,6 +105,22 @@ def test_wall_anchored_maps_follow_mirrored_moves(walls_data):
     grid = config.grid()
     o_map, _, _ = wall_anchored_maps(obs, act, rew, (1.0, -1.0, 0.0), grid, obs.reshape(-1, 3).mean(0), rew.mean(), config)
     assert float(grid[o_map[:, 0].argmax()]) > 10 and float(grid[o_map[:, 1].argmax()]) < -10
+
+
+def test_the_rebuild_sets_the_latents_scale_so_the_world_fits_the_grid(walls_data):
+    # moves of 1.5 a step would put the walls (30 apart) 45 apart, past the grid's edges at +-20;
+    # the rebuild scales them so that the landmarks sit landmark_span of the grid's width apart
+    obs, act, rew = _tensors(walls_data)
+    config = GridEMConfig(iters=1, walls_at=1, learn_moves=False, smooth_start=0.0, landmarks=(0, 1))
+    fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), config, moves=(-1.5, 1.5, 0.0))
+    assert fit.landmark_distance == pytest.approx(0.75 * 40)
+    scale = fit.moves[1]
+    assert 0.95 <= scale <= 1.15 and fit.moves[0] == pytest.approx(-scale)
+    centres = on_centres(fit.grid.numpy(), fit.o_map[:, 2].numpy())
+    assert np.allclose(sorted(centres), [scale * d for d in sorted(walls_data.env_config.doors)], atol=1.5)
+    # 0 keeps EM's own scale, and the world runs off the grid: the outer doors are squeezed
+    kept = fit_grid_em(obs, act, rew, _log_p0(config.grid()), replace(config, landmark_span=0.0), moves=(-1.5, 1.5, 0.0))
+    assert kept.moves == (-1.5, 1.5, 0.0) and kept.landmark_distance > 40
 
 
 def test_wall_anchored_maps_need_episodes_that_see_the_walls():

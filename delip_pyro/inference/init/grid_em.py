@@ -59,6 +59,10 @@ class GridEMConfig:
     landmark_min_steps: int = 20  # find_landmarks: steps a signal must be on to be considered
     anchor_bin: float = 0.5  # resolution of the dead-reckoned frames
     min_anchor_overlap: int = 50  # steps the two landmark frames must share to be placed
+    # the rebuild scales the moves so that the landmarks sit this fraction of the grid's width
+    # apart: the latent's scale is free, and EM's own can put the world past the grid's edges
+    # (docs/findings.md#the-second-layout-and-the-latents-scale); 0 keeps EM's scale
+    landmark_span: float = 0.75
 
     def __post_init__(self) -> None:
         problems = []
@@ -72,6 +76,8 @@ class GridEMConfig:
         for name in ("walls_at", "freeze_moves", "smooth_iters", "min_anchor_overlap"):
             if getattr(self, name) < 0:
                 problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.landmark_span < 1:
+            problems.append(f"landmark_span must be in [0, 1) (a fraction of the grid's width; 0: EM's own scale), got {self.landmark_span}")
         if self.smooth_start < 0:
             problems.append(f"smooth_start must be >= 0, got {self.smooth_start}")
         if self.walls_at > self.iters:
@@ -245,12 +251,13 @@ def _landmark_frames(obs, act, moves, config: GridEMConfig) -> list[tuple[torch.
     return frames
 
 
-def wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config: GridEMConfig | None = None) -> tuple[torch.Tensor, torch.Tensor | None, float]:
+def wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config: GridEMConfig | None = None,
+                       distance: float | None = None) -> tuple[torch.Tensor, torch.Tensor | None, float]:
     """An informed start ``(o_map [G, K], r_map [G, A] or None, landmark distance)`` from the two
     landmark signals: each step is placed by dead reckoning (``moves``) from its episode's nearest
     sighting of one landmark, one frame per landmark; the frames' distance is the one under which
     all signals agree best, and the two are centred on 0 (the prior's gauge). Signals and rewards
-    are then averaged per grid cell."""
+    are then averaged per grid cell. A given ``distance`` replaces the search."""
     config = config or GridEMConfig()
     B, T = act.shape
     n_actions = len(moves)
@@ -275,8 +282,8 @@ def wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config: Gri
     # every signal: under a wrong distance one landmark's region falls inside the other's frame
     sig_l, n_l = binned(*frames[0])
     sig_r, n_r = binned(*frames[1])
-    best, best_w = -float("inf"), None
-    for shift in range(int(8 / bw), int(60 / bw)):  # right frame = left frame + shift bins
+    best, best_w = -float("inf"), distance
+    for shift in range(int(8 / bw), int(60 / bw)) if distance is None else ():  # right frame = left frame + shift bins
         a, b = slice(shift, None), slice(None, len(edges) - 1 - shift)
         w = torch.minimum(n_l[a], n_r[b])
         if w.sum() < config.min_anchor_overlap:
@@ -308,6 +315,17 @@ def wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config: Gri
         na = blur(grid, torch.zeros(G, n_actions, dtype=grid.dtype).index_add_(0, cell, onehot), bw)
         r_map = (r_sums + prior_r) / (na + 1)
     return o_map, r_map, best_w
+
+
+def _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config: GridEMConfig):
+    """The wall-anchored maps with the moves scaled so that the landmarks sit
+    ``config.landmark_span`` of the grid's width apart: ``(o_map, r_map, distance, moves)``."""
+    o_map, r_map, distance = wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config)
+    if config.landmark_span > 0:
+        factor = config.landmark_span * float(grid[-1] - grid[0]) / distance
+        moves = tuple(m * factor for m in moves)
+        o_map, r_map, distance = wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config, distance * factor)
+    return o_map, r_map, distance, moves
 
 
 @dataclass
@@ -371,7 +389,7 @@ def fit_grid_em(
     if start_maps is not None:
         o_map, r_map = (m.clone() if m is not None else None for m in start_maps)
     elif config.start == "walls":
-        o_map, r_map, distance = wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config)
+        o_map, r_map, distance, moves = _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config)
     else:
         o_map = prior_o + config.init_noise * torch.randn(G, obs.shape[-1], generator=gen, dtype=dtype)
         r_map = None if rew is None else prior_r + config.init_noise * torch.randn(G, A, generator=gen, dtype=dtype)
@@ -380,9 +398,10 @@ def fit_grid_em(
     history = []
     for it in range(config.iters):
         if config.walls_at and it + 1 == config.walls_at:
-            o_map, r_map, distance = wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config)
+            o_map, r_map, distance, moves = _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config)
+            P = move_matrices(grid, moves, scale, config.clip)
             if log:
-                log(f"grid EM: maps rebuilt from the landmarks at iteration {it + 1}, {distance:.1f} apart")
+                log(f"grid EM: maps rebuilt from the landmarks at iteration {it + 1}, {distance:.1f} apart, moves {[round(m, 2) for m in moves]}")
         sub = episodes_at(it) if episodes_at is not None else slice(None)
         o, a = obs[sub], act[sub]
         r = rew[sub] if rew is not None else None
