@@ -17,6 +17,8 @@ import shutil
 import warnings
 from pathlib import Path
 
+import torch
+
 from delip_pyro.data import collect_random
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model
 from delip_pyro.envs import DoorsConfig
@@ -34,6 +36,9 @@ VARIANTS = {
     "exact": {"model_states": "exact"},
     "exact_lr3e-4": {"model_states": "exact", "lr": 3e-4},
     "lr3e-4": {"lr": 3e-4},
+    # every emission's log-variance floored (ModelConfig.clamp_mode "floor") for the whole run
+    "floor-5": {"clamp_epochs": 100000, "model": {"clamp_mode": "floor", "clamp_log_var": -5.0}},
+    "floor-4": {"clamp_epochs": 100000, "model": {"clamp_mode": "floor", "clamp_log_var": -4.0}},
     "guide_lr3e-3": {"lr": 3e-4, "guide_lr": 3e-3},
     "guide_lr1e-3": {"lr": 3e-4, "guide_lr": 1e-3},
 }
@@ -72,8 +77,13 @@ def main(argv=None) -> int:
     for v in args.variants:
         ck = out / f"{v}.pt"
         shutil.copy(start, ck)
+        train = dict(VARIANTS[v])
+        if "model" in train:  # the start's model configuration changed in the copy (a clamp, say)
+            saved = torch.load(ck, weights_only=False)
+            saved["model_config"].update(train.pop("model"))
+            torch.save(saved, ck)
         for epoch in range(1, args.epochs + 1):
-            tr = Trainer(data, ck, args.seed, config=TrainConfig(max_steps=0, max_epochs=epoch, checkpoint_every=1, **VARIANTS[v]), progress=False, resume=True)
+            tr = Trainer(data, ck, args.seed, config=TrainConfig(max_steps=0, max_epochs=epoch, checkpoint_every=1, **train), progress=False, resume=True)
             tr.run()
             print(json.dumps({"seed": args.seed, "variant": v, "epoch": epoch, "step": tr.step, **judge(ck, held, args.seed)}), flush=True)
     return 0

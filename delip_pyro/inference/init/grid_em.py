@@ -61,7 +61,7 @@ class GridEMConfig:
     min_anchor_overlap: int = 50  # steps the two landmark frames must share to be placed
     # the rebuild scales the moves so that the landmarks sit this fraction of the grid's width
     # apart: the latent's scale is free, and EM's own can put the world past the grid's edges
-    # (docs/findings.md#the-second-layout-and-the-latents-scale); 0 keeps EM's scale
+    # (docs/findings.md#the-second-layout); 0 keeps EM's scale
     landmark_span: float = 0.75
 
     def __post_init__(self) -> None:
