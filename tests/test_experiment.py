@@ -70,3 +70,17 @@ def test_presets_and_bad_settings():
         ExperimentConfig(variants=("full",))
     with pytest.raises(ValueError, match="unknown preset"):
         preset("huge")
+
+
+def test_the_moved_goal_reuses_the_pretraining_and_is_scored_on_its_own_goal(tmp_path):
+    out = tmp_path / "sweep"
+    args = ["--preset", "tiny", "--out", str(out), "--no-progress", "--exp-eval-episodes", "2",
+            "--exp-variants", "rewards-only", "changed-reward", "--exp-methods", "delip", "oracle", "--exp-train-episodes", "10"]
+    assert main(args) == 0
+    records = {r["cell_id"]: r for r in read_results(out / "results.jsonl")}
+    assert all(r["status"] == "ok" for r in records.values()), [r.get("error") for r in records.values()]
+    # one reward-free pretraining serves both variants
+    assert sorted(p.name for p in (out / "shared").iterdir()) == ["delip-pretrain-s0"]
+    goals = {cid: r["config"]["env"]["goal_door"] for cid, r in records.items()}
+    assert goals["changed-reward/delip/n10/s0"] == goals["changed-reward/oracle/ref/s0"] == ExperimentConfig().changed_goal_door == 1
+    assert goals["rewards-only/delip/n10/s0"] == 2
