@@ -36,6 +36,9 @@ VARIANTS = {
     "exact": {"model_states": "exact"},
     "exact_lr3e-4": {"model_states": "exact", "lr": 3e-4},
     "lr3e-4": {"lr": 3e-4},
+    "lr1e-4": {"lr": 1e-4},
+    "free_tr": {"freeze_transition_epochs": 0},
+    "guide_first2": {"freeze_model_epochs": 2},
     # every emission's log-variance floored (ModelConfig.clamp_mode "floor") for the whole run
     "floor-5": {"clamp_epochs": 100000, "model": {"clamp_mode": "floor", "clamp_log_var": -5.0}},
     "floor-4": {"clamp_epochs": 100000, "model": {"clamp_mode": "floor", "clamp_log_var": -4.0}},
