@@ -65,7 +65,9 @@ class TrainConfig:
     # joint SVI bent the start's geometry within 72 steps on 3 seeds of 5, docs/findings.md#seeds-2-4-the-doors-go-in-the-first-epoch),
     # 3e-3 after a random one and for Rewards-Only
     lr: float | None = None
-    guide_lr: float | None = None  # the guide's step size (None: lr); a faster guide can follow a sharpening model
+    # the guide's own step size (None: lr); a faster guide did not close the gap and bent the
+    # model sooner (docs/findings.md#seeds-2-4-the-doors-go-in-the-first-epoch)
+    guide_lr: float | None = None
     beta1: float = 0.9
     beta2: float = 0.999
     clip_norm: float = 10.0  # ClippedAdam's gradient-norm clip; 0: plain Adam, no clipping
