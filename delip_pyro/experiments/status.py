@@ -34,8 +34,9 @@ def sweep_status(out_dir: str | os.PathLike) -> dict:
     config = _config(out)
     cells = plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
     latest = {r["cell_id"]: r for r in read_results(out / "results.jsonl")}
+    planned = {c.cell_id for c in cells}
     ok = {k for k, r in latest.items() if r.get("status") == "ok"}
-    failed = sorted(k for k, r in latest.items() if r.get("status") != "ok" and k in {c.cell_id for c in cells})
+    failed = sorted(k for k, r in latest.items() if r.get("status") != "ok" and k in planned)
     left = [c for c in cells if c.cell_id not in ok]
     seconds = defaultdict(list)
     for r in latest.values():
@@ -53,7 +54,7 @@ def sweep_status(out_dir: str | os.PathLike) -> dict:
     return {
         "out": str(out),
         "cells": len(cells),
-        "finished": len([c for c in cells if c.cell_id in ok]),
+        "finished": len(planned & ok),
         "failed": failed,
         "left": [c.cell_id for c in left],
         "shared_built": sorted(k for k, v in deps.items() if v),
