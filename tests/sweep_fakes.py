@@ -21,7 +21,9 @@ def run(cell, config, deps, workdir):
     log = Path(config["log"])
     with open(log / "runs.txt", "a") as f:
         f.write(cell.cell_id + "\n")
-    if config.get("fail_at") is not None and cell.train_episodes == config["fail_at"]:
+    # a cell fails while the log folder holds fail_at.txt naming its size (a fault fixed between runs)
+    fail = log / "fail_at.txt"
+    if fail.exists() and cell.train_episodes == int(fail.read_text()):
         raise RuntimeError("boom at %d" % cell.train_episodes)
     for p in deps.values():
         assert (p / "built").exists()

@@ -1,5 +1,6 @@
 """The paper's experiment end to end on the tiny preset: every method, both standard variants."""
 
+import csv
 import json
 
 import pytest
@@ -26,11 +27,22 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
         assert {"method", "episodes", "seed", "mean_return", "stderr_return", "mean_regret", "seconds_per_step",
                 "simulations_per_step", "config", "version", "variant", "train_episodes", "train_seconds"} <= set(r)
         assert len(r["action_counts"]) == 3 and sum(r["action_counts"]) == 2 * 100  # 2 episodes of 100 steps
+        # every DELIP model is diagnosed on held-out episodes of its own task
+        if r["method"] == "delip":
+            q = r["model_quality"]
+            assert 0 <= q["doors_found"] <= 4 and q["states"] == "exact" and q["episodes"] == 20
+            assert q["heldout_elbo_per_step"] <= q["heldout_iwae_per_step"] + 0.05
+            assert q["elbo_gap_per_step"] == pytest.approx(q["heldout_log_likelihood_per_step"] - q["heldout_elbo_per_step"])
+        else:
+            assert "model_quality" not in r
     ro = [r for r in records if r["variant"] == "rewards-only" and r["method"] in ("delip", "drqn")]
     assert len(ro) == 4
     # the seed's reward-free pretraining was built once per method and shared by both sizes
     assert sorted(p.name for p in (out / "shared").iterdir()) == ["delip-pretrain-s0", "drqn-pretrain-s0"]
     assert json.loads((out / "sweep.json").read_text())["config"]["train_episodes"] == [10, 20]
+    rows = list(csv.DictReader((out / "summary.csv").open()))
+    assert {r["model_ok_rate"] != "" for r in rows if r["method"] == "delip"} == {True}
+    assert {r["model_ok_rate"] for r in rows if r["method"] != "delip"} == {""}
     # resuming recomputes nothing; a new sweep into the same folder is refused
     before = (out / "results.jsonl").read_text()
     assert main(args + ["--resume"]) == 0
@@ -38,6 +50,12 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     assert main(args) == 2
     assert "pass --resume to continue it" in capsys.readouterr().err
+    # a resume under other settings would mix two protocols; choosing fewer cells, or more workers, does not
+    assert main(args + ["--resume", "--exp-simulations", "60"]) == 2
+    err = capsys.readouterr().err
+    assert "sweep.json" in err and "simulations: 50 there, 60 now" in err
+    assert main(args + ["--resume", "--exp-workers", "2", "--exp-train-episodes", "10"]) == 0
+    assert (out / "results.jsonl").read_text() == before
 
 
 def test_status_says_what_a_sweep_has_left_and_runs_nothing(tmp_path, capsys):
@@ -64,6 +82,15 @@ def test_presets_and_bad_settings():
     # every variant, and the paper's reward-free pretraining
     assert set(quick.variants) == {"full-env", "rewards-only", "changed-reward"} and quick.pretrain_episodes == 8000
     assert ExperimentConfig().simulations == 2000 and ExperimentConfig().eval_episodes == 100
+    # the paper's protocol, bounded by steps and updates only, so that no result depends on the load
+    paper = preset("paper")
+    assert paper.seeds == (0, 1, 2) and len(paper.train_episodes) >= 6
+    assert min(paper.train_episodes) == 25 and max(paper.train_episodes) == 8000
+    assert (paper.eval_episodes, paper.simulations, paper.rollout_depth, paper.particles, paper.pretrain_episodes) == (100, 2000, 30, 1000, 8000)
+    assert set(paper.variants) == {"full-env", "rewards-only", "changed-reward"}
+    assert set(paper.methods) == {"delip", "drqn", "oracle", "random"}
+    assert paper.delip_max_steps > 0 and paper.delip_pretrain_max_steps > 0 and paper.drqn_max_epochs > 0
+    assert paper.delip_time_budget_s == paper.delip_pretrain_time_budget_s == paper.drqn_time_limit_s == 0
     with pytest.raises(ValueError, match="unknown methods"):
         ExperimentConfig(methods=("delip", "ppo"))
     with pytest.raises(ValueError, match="unknown variants"):

@@ -16,8 +16,10 @@ REG = {
 }
 
 
-def _cfg(tmp_path, **kw):
+def _cfg(tmp_path, fail_at=None, **kw):
     (tmp_path / "log").mkdir(exist_ok=True)
+    if fail_at is not None:
+        (tmp_path / "log" / "fail_at.txt").write_text(str(fail_at))
     return {"log": str(tmp_path / "log"), **kw}
 
 
@@ -53,7 +55,7 @@ def test_sweep_runs_records_failures_and_resumes(tmp_path, workers):
     assert (out / "results.jsonl").read_bytes() == before
     # resume: only the failed cells run again (now they succeed), nothing finished is recomputed
     (tmp_path / "log" / "runs.txt").unlink()
-    cfg["fail_at"] = None
+    (tmp_path / "log" / "fail_at.txt").unlink()
     res = run_sweep(cfg, cells, REG, out, resume=True, workers=workers, progress=False)
     assert res.skipped == 6 and res.ran == 2 and not res.failed
     assert sorted(_lines(tmp_path / "log" / "runs.txt")) == ["full-env/learner/n100/s0", "full-env/learner/n100/s1"]

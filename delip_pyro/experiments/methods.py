@@ -51,6 +51,9 @@ class ExperimentConfig:
     drqn_max_epochs: int = 10000  # DRQN epochs are mini-batch updates (see DRQNConfig)
     drqn_pretrain_max_epochs: int = 10000
     drqn_time_limit_s: float = 900.0
+    # fresh held-out episodes on which each DELIP cell's model is diagnosed (doors, R^2, the ELBO
+    # gap; docs/method.md#the-model-quality-diagnostic), recorded as the cell's "model_quality"; 0: skip
+    quality_episodes: int = 200
     workers: int = 2
 
     def __post_init__(self) -> None:
@@ -71,6 +74,8 @@ class ExperimentConfig:
         for name in ("eval_episodes", "pretrain_episodes", "simulations", "rollout_depth", "particles", "workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.quality_episodes < 0:
+            raise ValueError(f"quality_episodes must be >= 0 (0: skip the diagnostic), got {self.quality_episodes}")
 
     def env_config(self, variant: str) -> DoorsConfig:
         if variant == "changed-reward":
@@ -79,8 +84,19 @@ class ExperimentConfig:
 
 
 PRESETS: dict[str, dict] = {
-    # the paper's protocol: every size, 3 seeds, 100 evaluation episodes, 2,000 simulations
-    "paper": {"variants": ("full-env", "rewards-only", "changed-reward")},
+    # the paper's protocol (3 seeds, 100 evaluation episodes, 2,000 simulations, 1,000 particles,
+    # 8,000 pretraining episodes, every variant) on 6 sizes, with training bounded by steps so that
+    # no result depends on the machine's load; DELIP trains as `delip train` does by default
+    # (docs/findings.md#the-paper-experiment: its cost and why these budgets)
+    "paper": {
+        "variants": ("full-env", "rewards-only", "changed-reward"),
+        "train_episodes": (25, 50, 100, 400, 1600, 8000),
+        "delip_max_steps": 400,
+        "delip_pretrain_max_steps": 432,
+        "delip_time_budget_s": 0.0,
+        "delip_pretrain_time_budget_s": 0.0,
+        "drqn_time_limit_s": 0.0,
+    },
     # every variant on few sizes and one seed, the paper's 8,000 pretraining episodes, short
     # training and cheaper planning (its cost and results: docs/findings.md#the-quick-experiment)
     "quick": {
@@ -118,6 +134,7 @@ PRESETS: dict[str, dict] = {
         "drqn_max_epochs": 20,
         "drqn_pretrain_max_epochs": 20,
         "drqn_time_limit_s": 30.0,
+        "quality_episodes": 20,
         "workers": 1,
     },
 }
@@ -225,9 +242,32 @@ def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -
     tc = _delip_train_config(config, mode)
     Trainer(data, ckpt, cell.seed, config=tc, pretrained=pretrained, progress=False, force=True, init_config=_delip_init(config)).run()
     train_seconds = time.perf_counter() - t0
+    quality = model_quality(ckpt, cell, config)
     pomcp, filt = _planning_configs(config)
     agent = DELIPAgent(load_model(ckpt), pomcp, filt, seed=cell.seed)
-    return {**_evaluate(agent, cell, config), "train_seconds": train_seconds}
+    return {**_evaluate(agent, cell, config), "train_seconds": train_seconds, "model_quality": quality}
+
+
+QUALITY_KEYS = ("doors_found", "spurious_door_regions", "goal_reward_found", "heldout_elbo_per_step",
+                "heldout_iwae_per_step", "heldout_log_likelihood_per_step", "elbo_gap_per_step")
+
+
+def model_quality(ckpt: Path, cell: Cell, config: ExperimentConfig) -> dict | None:
+    """The model-quality diagnostic of a cell's DELIP checkpoint on fresh held-out episodes of its
+    task: doors, goal, R^2 of position (the model's exact posterior and the guide) and the ELBO gap."""
+    if not config.quality_episodes:
+        return None
+    from ..diagnostics.quality import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model
+    from ..inference.loading import load_model_and_guide
+
+    model, guide, _ = load_model_and_guide(ckpt)
+    held = collect_random(config.quality_episodes, HELDOUT_SEED_OFFSET + cell.seed, config.env_config(cell.variant))
+    t0 = time.perf_counter()
+    res = evaluate_model(model, guide, held, DiagnosticConfig(episodes=config.quality_episodes), seed=cell.seed)
+    al = res["alignment"]
+    return {**{k: res.get(k) for k in QUALITY_KEYS}, "r2_position": al["r2_position_on_latent"], "states": al["states"],
+            "guide_r2_position": al["guide_r2_position_on_latent"], "episodes": config.quality_episodes,
+            "seconds": time.perf_counter() - t0}
 
 
 def run_drqn(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:

@@ -24,6 +24,9 @@ SUMMARY_COLUMNS = (
     "stderr_regret",
     "stderr_basis",
     "mean_train_seconds",
+    "model_ok_rate",
+    "mean_guide_r2",
+    "mean_elbo_gap",
 )
 REFERENCE_METHODS = ("oracle", "random", "full-info")
 
@@ -89,11 +92,27 @@ def summarise(records: list[dict]) -> list[dict]:
                 "stderr_regret": se_reg,
                 "stderr_basis": basis,
                 "mean_train_seconds": float(np.mean(secs)) if secs else None,
+                **_quality_columns(rs),
             }
         )
     rows.extend(_ceiling_rows(latest.values()))
     rows.sort(key=lambda r: (r["variant"], r["method"], -1 if r["train_episodes"] is None else r["train_episodes"]))
     return rows
+
+
+def model_ok(quality: dict) -> bool:
+    """A model that found the world: all 4 doors, no spurious door and the goal reward."""
+    return quality.get("doors_found") == 4 and quality.get("spurious_door_regions") == 0 and bool(quality.get("goal_reward_found"))
+
+
+def _quality_columns(records: list[dict]) -> dict:
+    """Over the seeds whose cell recorded a model-quality diagnostic (DELIP): the share of models that
+    found the world, the guide's mean R^2 of position and the mean ELBO gap per step (else None)."""
+    qs = [r["model_quality"] for r in records if r.get("model_quality")]
+    gaps = [q["elbo_gap_per_step"] for q in qs if q.get("elbo_gap_per_step") is not None]
+    return {"model_ok_rate": float(np.mean([model_ok(q) for q in qs])) if qs else None,
+            "mean_guide_r2": float(np.mean([q["guide_r2_position"] for q in qs])) if qs else None,
+            "mean_elbo_gap": float(np.mean(gaps)) if gaps else None}
 
 
 def _ceiling_rows(records) -> list[dict]:
@@ -115,7 +134,8 @@ def _ceiling_rows(records) -> list[dict]:
             se, basis = _stderr(episodes), "episodes"
         rows.append({"variant": variant, "method": "full-info", "train_episodes": None, "n_seeds": v.size,
                      "mean_return": float(v.mean()), "stderr_return": se,
-                     "mean_regret": 0.0, "stderr_regret": 0.0, "stderr_basis": basis, "mean_train_seconds": None})
+                     "mean_regret": 0.0, "stderr_regret": 0.0, "stderr_basis": basis, "mean_train_seconds": None,
+                     "model_ok_rate": None, "mean_guide_r2": None, "mean_elbo_gap": None})
     return rows
 
 

@@ -164,6 +164,24 @@ class _Executor:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
 
+# settings that choose which cells run, or how many at once, not what a cell computes: a sweep may
+# be resumed with more seeds or sizes, or one seed at a time
+RUN_ONLY_SETTINGS = ("variants", "methods", "train_episodes", "seeds", "workers")
+
+
+def check_same_protocol(sweep_json: Path, config_dict: dict) -> None:
+    """Refuse to resume a sweep under other settings: its finished cells would mix two protocols."""
+    if not sweep_json.exists():
+        return
+    before = json.loads(sweep_json.read_text()).get("config", {})
+    now = json.loads(json.dumps(config_dict, default=str))  # tuples as the file holds them: lists
+    differ = sorted(k for k in set(before) | set(now) if k not in RUN_ONLY_SETTINGS and before.get(k) != now.get(k))
+    if differ:
+        shown = "; ".join(f"{k}: {before.get(k)!r} there, {now.get(k)!r} now" for k in differ[:4])
+        raise ValueError(f"{sweep_json}: the sweep ran with other settings ({shown}); resume it with the same "
+                         "preset and options, or start a new sweep in another folder")
+
+
 def cell_line(record: dict, finished: int, total: int, left: int, seconds_per_cell: float) -> str:
     """One progress line for a finished cell: its return (or error), time, the cells left and the
     time to finish at ``seconds_per_cell`` (the sweep's pace so far, workers included)."""
@@ -214,8 +232,10 @@ def run_sweep(
     results_path = out / "results.jsonl"
     if results_path.exists() and not resume:
         raise FileExistsError(f"{results_path}: a sweep already wrote results here; pass --resume to continue it")
-    out.mkdir(parents=True, exist_ok=True)
     config_dict = asdict(config) if hasattr(config, "__dataclass_fields__") else dict(config)
+    if resume:
+        check_same_protocol(out / "sweep.json", config_dict)
+    out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "sweep.json", {"config": config_dict, "version": __version__, "cells": len(cells)})
 
     done = {r["cell_id"] for r in read_results(results_path) if r.get("status") == "ok"}
