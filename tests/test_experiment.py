@@ -18,7 +18,7 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
     # one progress line per finished cell, counting down to the last
     assert len(lines) == 12 and lines[-1].startswith("cell 12/12 ") and "0 left, about 0 min to go" in lines[-1]
     assert all("return " in x for x in lines)
-    for name in ("results.jsonl", "summary.csv", "return_regret.png", "sweep.json"):
+    for name in ("results.jsonl", "summary.csv", "model_quality.csv", "return_regret.png", "sweep.json"):
         assert (out / name).exists(), name
     records = read_results(out / "results.jsonl")
     # 2 variants x (delip, drqn at 2 sizes + oracle + random)
@@ -40,6 +40,8 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
     # the seed's reward-free pretraining was built once per method and shared by both sizes
     assert sorted(p.name for p in (out / "shared").iterdir()) == ["delip-pretrain-s0", "drqn-pretrain-s0"]
     assert json.loads((out / "sweep.json").read_text())["config"]["train_episodes"] == [10, 20]
+    quality = list(csv.DictReader((out / "model_quality.csv").open()))
+    assert sorted(r["cell_id"] for r in quality) == sorted(r["cell_id"] for r in records if r["method"] == "delip")
     rows = list(csv.DictReader((out / "summary.csv").open()))
     assert {r["model_ok_rate"] != "" for r in rows if r["method"] == "delip"} == {True}
     assert {r["model_ok_rate"] for r in rows if r["method"] != "delip"} == {""}
@@ -111,3 +113,19 @@ def test_the_moved_goal_reuses_the_pretraining_and_is_scored_on_its_own_goal(tmp
     goals = {cid: r["config"]["env"]["goal_door"] for cid, r in records.items()}
     assert goals["changed-reward/delip/n10/s0"] == goals["changed-reward/oracle/ref/s0"] == ExperimentConfig().changed_goal_door == 1
     assert goals["rewards-only/delip/n10/s0"] == 2
+
+
+def test_status_prices_a_cell_left_at_its_own_size(tmp_path):
+    from dataclasses import asdict
+
+    from delip_pyro.experiments.status import sweep_status
+
+    config = preset("tiny", variants=("full-env",), methods=("drqn",), train_episodes=(10, 20), seeds=(0, 1))
+    (tmp_path / "sweep.json").write_text(json.dumps({"config": asdict(config)}))
+    done = [(0, 10, 10.0), (0, 20, 100.0), (1, 10, 10.0)]
+    (tmp_path / "results.jsonl").write_text("".join(
+        json.dumps({"cell_id": f"full-env/drqn/n{n}/s{s}", "variant": "full-env", "method": "drqn", "train_episodes": n,
+                    "seed": s, "status": "ok", "wall_seconds": w}) + "\n" for s, n, w in done))
+    status = sweep_status(tmp_path)
+    assert status["left"] == ["full-env/drqn/n20/s1"]
+    assert status["seconds_left"] == 100.0  # seed 0's cell of that size, not the kind's mean of 40

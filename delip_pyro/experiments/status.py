@@ -29,7 +29,8 @@ def _config(out: Path) -> ExperimentConfig:
 def sweep_status(out_dir: str | os.PathLike) -> dict:
     """Cells planned, finished, failed and left; shared builds done and missing; the mean wall
     seconds per (variant, method) of the finished cells, and from them the time left at the
-    sweep's ``workers`` (cells of a kind not yet timed count at the mean of every finished cell)."""
+    sweep's ``workers`` (a cell counts at its size's mean where one is timed, else its kind's,
+    else the mean of every finished cell)."""
     out = Path(out_dir)
     config = _config(out)
     cells = plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
@@ -38,14 +39,17 @@ def sweep_status(out_dir: str | os.PathLike) -> dict:
     ok = {k for k, r in latest.items() if r.get("status") == "ok"}
     failed = sorted(k for k, r in latest.items() if r.get("status") != "ok" and k in planned)
     left = [c for c in cells if c.cell_id not in ok]
-    seconds = defaultdict(list)
+    seconds, sized = defaultdict(list), defaultdict(list)
     for r in latest.values():
         if r.get("status") == "ok" and "wall_seconds" in r:
             seconds[(r["variant"], r["method"])].append(float(r["wall_seconds"]))
+            sized[(r["variant"], r["method"], r.get("train_episodes"))].append(float(r["wall_seconds"]))
     every = [s for v in seconds.values() for s in v]
     mean = {k: float(np.mean(v)) for k, v in seconds.items()}
+    mean_sized = {k: float(np.mean(v)) for k, v in sized.items()}
     fallback = float(np.mean(every)) if every else None
-    todo_seconds = [mean.get((c.variant, c.method), fallback) for c in left]
+    # a cell's cost grows with its data: its own size's pace where another seed has timed it
+    todo_seconds = [mean_sized.get((c.variant, c.method, c.train_episodes), mean.get((c.variant, c.method), fallback)) for c in left]
     deps = {}
     for c in cells:
         spec = REGISTRY[c.method]

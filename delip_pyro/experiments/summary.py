@@ -150,6 +150,35 @@ def write_summary_csv(rows: list[dict], path: str | os.PathLike) -> Path:
     return path
 
 
+QUALITY_COLUMNS = ("cell_id", "variant", "train_episodes", "seed", "mean_return", "model_ok", "doors_found",
+                   "spurious_door_regions", "goal_reward_found", "r2_position", "guide_r2_position",
+                   "heldout_elbo_per_step", "heldout_iwae_per_step", "heldout_log_likelihood_per_step", "elbo_gap_per_step")
+
+
+def quality_rows(records: list[dict]) -> list[dict]:
+    """One row per finished cell whose model was diagnosed (DELIP): its return beside its model's quality."""
+    latest = {r["cell_id"]: r for r in records if r.get("status", "ok") == "ok" and r.get("model_quality")}
+    rows = []
+    for r in latest.values():
+        q = r["model_quality"]
+        rows.append({**{k: r.get(k) for k in ("cell_id", "variant", "train_episodes", "seed", "mean_return")},
+                     "model_ok": model_ok(q), **{k: q.get(k) for k in QUALITY_COLUMNS[6:]}})
+    rows.sort(key=lambda r: (r["variant"], r["train_episodes"], r["seed"]))
+    return rows
+
+
+def write_quality_csv(rows: list[dict], path: str | os.PathLike) -> Path:
+    """``model_quality.csv``: each DELIP cell's return and the diagnostic of its model."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=QUALITY_COLUMNS)
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: ("" if r[k] is None else r[k]) for k in QUALITY_COLUMNS})
+    return path
+
+
 def plot_summary(rows: list[dict], path: str | os.PathLike, title: str | None = None) -> Path:
     """Mean return (top) and mean regret (bottom) vs training episodes, one column per variant.
 

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from .. import __version__
 from ..io import atomic_write_json
-from .summary import plot_summary, read_results, summarise, write_summary_csv
+from .summary import plot_summary, quality_rows, read_results, summarise, write_quality_csv, write_summary_csv
 
 VARIANTS = ("full-env", "rewards-only", "changed-reward")
 
@@ -309,7 +309,9 @@ def run_sweep(
     finally:
         executor.close()
 
-    rows = summarise(read_results(results_path))
+    records = read_results(results_path)
+    rows = summarise(records)
     write_summary_csv(rows, out / "summary.csv")
+    write_quality_csv(quality_rows(records), out / "model_quality.csv")
     figure = plot_summary(rows, out / "return_regret.png") if rows else None
     return SweepOutcome(out, ran, skipped, failed, rows, figure)
