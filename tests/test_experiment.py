@@ -18,7 +18,7 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
     # one progress line per finished cell, counting down to the last
     assert len(lines) == 12 and lines[-1].startswith("cell 12/12 ") and "0 left, about 0 min to go" in lines[-1]
     assert all("return " in x for x in lines)
-    for name in ("results.jsonl", "summary.csv", "model_quality.csv", "return_regret.png", "sweep.json"):
+    for name in ("results.jsonl", "summary.csv", "model_quality.csv", "comparison.csv", "return_regret.png", "sweep.json"):
         assert (out / name).exists(), name
     records = read_results(out / "results.jsonl")
     # 2 variants x (delip, drqn at 2 sizes + oracle + random)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from delip_pyro.experiments.summary import read_results, summarise, write_summary_csv
+from delip_pyro.experiments.summary import comparison_rows, quality_rows, read_results, summarise, write_summary_csv
 from delip_pyro.experiments.sweep import MethodSpec, plan_cells, run_sweep
 
 REG = {
@@ -96,6 +96,32 @@ def test_summary_means_and_standard_errors_on_hand_made_results(tmp_path):
             "returns": [1.0, 2.0, 3.0], "regrets": [88.0, 88.0, 88.0], "status": "ok"}]
     ceiling = next(r for r in summarise(one) if r["method"] == "full-info")
     assert ceiling["stderr_basis"] == "episodes" and ceiling["stderr_return"] == pytest.approx(1 / math.sqrt(3))
+
+
+def test_comparison_pairs_delip_and_drqn_by_seed_and_reads_each_model():
+    good = {"doors_found": 4, "spurious_door_regions": 0, "goal_reward_found": True, "guide_r2_position": 0.9, "elbo_gap_per_step": 0.5}
+    bent = {**good, "doors_found": 3, "guide_r2_position": 0.7, "elbo_gap_per_step": 1.5}
+
+    def rec(method, seed, ret, quality=None, n=100):
+        r = {"cell_id": f"rewards-only/{method}/n{n}/s{seed}", "variant": "rewards-only", "method": method, "train_episodes": n,
+             "seed": seed, "mean_return": ret, "mean_regret": 90.0 - ret, "status": "ok"}
+        return {**r, "model_quality": quality} if quality else r
+
+    recs = [rec("delip", 0, 80.0, good), rec("delip", 1, 60.0, bent), rec("delip", 2, 90.0, good),
+            rec("drqn", 0, 70.0), rec("drqn", 1, 65.0), rec("drqn", 2, 70.0),
+            rec("delip", 0, 50.0, good, n=25)]  # no DRQN cell to pair it with
+    (row,) = comparison_rows(recs)
+    diffs = np.array([10.0, -5.0, 20.0])
+    assert (row["variant"], row["train_episodes"], row["n_pairs"]) == ("rewards-only", 100, 3)
+    assert row["mean_difference"] == pytest.approx(diffs.mean())
+    assert row["stderr_difference"] == pytest.approx(diffs.std(ddof=1) / math.sqrt(3))
+    assert row["delip_ahead"] == 2 and row["delip_model_ok"] == 2
+    quality = quality_rows(recs)
+    assert [q["model_ok"] for q in quality] == [True, True, False, True]  # by size, then seed
+    summary = {(r["method"], r["train_episodes"]): r for r in summarise(recs)}
+    assert summary[("delip", 100)]["model_ok_rate"] == pytest.approx(2 / 3)
+    assert summary[("delip", 100)]["mean_elbo_gap"] == pytest.approx(2.5 / 3)
+    assert summary[("drqn", 100)]["model_ok_rate"] is None
 
 
 @pytest.mark.slow

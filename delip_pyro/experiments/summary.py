@@ -140,13 +140,51 @@ def _ceiling_rows(records) -> list[dict]:
 
 
 def write_summary_csv(rows: list[dict], path: str | os.PathLike) -> Path:
+    return _write_csv(rows, SUMMARY_COLUMNS, path)
+
+
+COMPARISON_COLUMNS = ("variant", "train_episodes", "n_pairs", "mean_delip", "mean_drqn", "mean_difference",
+                      "stderr_difference", "delip_ahead", "delip_model_ok")
+
+
+def comparison_rows(records: list[dict], a: str = "delip", b: str = "drqn") -> list[dict]:
+    """DELIP against DRQN per (variant, size), paired by seed (both learn from the same episodes and
+    are scored on the same ones): the mean difference of returns with its standard error over
+    seeds, the seeds on which DELIP is ahead, and those on which DELIP's model found the world."""
+    latest = {r["cell_id"]: r for r in records if r.get("status", "ok") == "ok"}
+    by = defaultdict(dict)
+    for r in latest.values():
+        if r["method"] in (a, b) and r.get("train_episodes") is not None:
+            by[(r["variant"], r["train_episodes"], r["seed"])][r["method"]] = r
+    groups = defaultdict(list)
+    for (variant, n, _seed), pair in by.items():
+        if a in pair and b in pair:
+            groups[(variant, n)].append(pair)
+    rows = []
+    for (variant, n), pairs in sorted(groups.items()):
+        ra = np.array([p[a]["mean_return"] for p in pairs], float)
+        rb = np.array([p[b]["mean_return"] for p in pairs], float)
+        ok = [model_ok(p[a]["model_quality"]) for p in pairs if p[a].get("model_quality")]
+        rows.append({"variant": variant, "train_episodes": n, "n_pairs": len(pairs), "mean_delip": float(ra.mean()),
+                     "mean_drqn": float(rb.mean()), "mean_difference": float((ra - rb).mean()),
+                     "stderr_difference": _stderr(ra - rb), "delip_ahead": int((ra > rb).sum()),
+                     "delip_model_ok": int(sum(ok)) if ok else None})
+    return rows
+
+
+def write_comparison_csv(rows: list[dict], path: str | os.PathLike) -> Path:
+    """``comparison.csv``: DELIP against DRQN, paired by seed."""
+    return _write_csv(rows, COMPARISON_COLUMNS, path)
+
+
+def _write_csv(rows: list[dict], columns, path) -> Path:
     path = Path(path)
     with atomic_path(path) as tmp:
         with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=SUMMARY_COLUMNS)
+            w = csv.DictWriter(f, fieldnames=columns)
             w.writeheader()
             for r in rows:
-                w.writerow({k: ("" if r[k] is None else r[k]) for k in SUMMARY_COLUMNS})
+                w.writerow({k: ("" if r[k] is None else r[k]) for k in columns})
     return path
 
 
@@ -169,14 +207,7 @@ def quality_rows(records: list[dict]) -> list[dict]:
 
 def write_quality_csv(rows: list[dict], path: str | os.PathLike) -> Path:
     """``model_quality.csv``: each DELIP cell's return and the diagnostic of its model."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=QUALITY_COLUMNS)
-            w.writeheader()
-            for r in rows:
-                w.writerow({k: ("" if r[k] is None else r[k]) for k in QUALITY_COLUMNS})
-    return path
+    return _write_csv(rows, QUALITY_COLUMNS, path)
 
 
 def plot_summary(rows: list[dict], path: str | os.PathLike, title: str | None = None) -> Path:

@@ -23,7 +23,8 @@ from tqdm.auto import tqdm
 
 from .. import __version__
 from ..io import atomic_write_json
-from .summary import plot_summary, quality_rows, read_results, summarise, write_quality_csv, write_summary_csv
+from .summary import (comparison_rows, plot_summary, quality_rows, read_results, summarise, write_comparison_csv,
+                      write_quality_csv, write_summary_csv)
 
 VARIANTS = ("full-env", "rewards-only", "changed-reward")
 
@@ -313,5 +314,6 @@ def run_sweep(
     rows = summarise(records)
     write_summary_csv(rows, out / "summary.csv")
     write_quality_csv(quality_rows(records), out / "model_quality.csv")
+    write_comparison_csv(comparison_rows(records), out / "comparison.csv")
     figure = plot_summary(rows, out / "return_regret.png") if rows else None
     return SweepOutcome(out, ran, skipped, failed, rows, figure)
