@@ -74,6 +74,13 @@ def test_status_says_what_a_sweep_has_left_and_runs_nothing(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "3 of 4 cells finished, 1 left" in text and f"left: {lost}" in text and "time left: about" in text
     assert len(results.read_text().splitlines()) == 3  # nothing ran
+    # a sweep run one seed at a time is one sweep: the status counts every cell any run planned
+    assert main(["--preset", "tiny", "--out", str(out), "--no-progress", "--exp-eval-episodes", "2", "--exp-methods", "oracle", "random",
+                 "--seed", "1", "--exp-variants", "full-env", "--resume"]) == 0
+    capsys.readouterr()
+    assert main(["--status", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "5 of 6 cells finished, 1 left" in text and f"left: {lost}" in text
     assert main(["--status", str(tmp_path / "nothing")]) == 2
     assert "no sweep.json" in capsys.readouterr().err
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from .methods import REGISTRY, ExperimentConfig
 from .summary import read_results
-from .sweep import DONE_MARKER, plan_cells, resolve
+from .sweep import DONE_MARKER, Cell, plan_cells, resolve
 
 
 class SweepStatusError(ValueError):
@@ -33,7 +33,8 @@ def sweep_status(out_dir: str | os.PathLike) -> dict:
     else the mean of every finished cell)."""
     out = Path(out_dir)
     config = _config(out)
-    cells = plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
+    saved = json.loads((out / "sweep.json").read_text()).get("planned")
+    cells = [Cell.from_id(c) for c in saved] if saved else plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
     latest = {r["cell_id"]: r for r in read_results(out / "results.jsonl")}
     planned = {c.cell_id for c in cells}
     ok = {k for k, r in latest.items() if r.get("status") == "ok"}

@@ -43,6 +43,12 @@ class Cell:
         n = "ref" if self.train_episodes is None else f"n{self.train_episodes}"
         return f"{self.variant}/{self.method}/{n}/s{self.seed}"
 
+    @classmethod
+    def from_id(cls, cell_id: str) -> "Cell":
+        """The cell of a ``cell_id`` ("variant/method/n25/s0", or ".../ref/s0")."""
+        variant, method, n, seed = cell_id.split("/")
+        return cls(variant, method, None if n == "ref" else int(n[1:]), int(seed[1:]))
+
 
 @dataclass(frozen=True)
 class Dependency:
@@ -183,6 +189,10 @@ def check_same_protocol(sweep_json: Path, config_dict: dict) -> None:
                          "preset and options, or start a new sweep in another folder")
 
 
+def _planned_before(sweep_json: Path) -> list[str]:
+    return json.loads(sweep_json.read_text()).get("planned", []) if sweep_json.exists() else []
+
+
 def cell_line(record: dict, finished: int, total: int, left: int, seconds_per_cell: float) -> str:
     """One progress line for a finished cell: its return (or error), time, the cells left and the
     time to finish at ``seconds_per_cell`` (the sweep's pace so far, workers included)."""
@@ -237,7 +247,10 @@ def run_sweep(
     if resume:
         check_same_protocol(out / "sweep.json", config_dict)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "sweep.json", {"config": config_dict, "version": __version__, "cells": len(cells)})
+    # every cell any run of this folder planned: a sweep run one seed at a time is still one sweep
+    planned = list(_planned_before(out / "sweep.json") if resume else [])
+    planned += [c.cell_id for c in cells if c.cell_id not in set(planned)]
+    atomic_write_json(out / "sweep.json", {"config": config_dict, "version": __version__, "cells": len(planned), "planned": planned})
 
     done = {r["cell_id"] for r in read_results(results_path) if r.get("status") == "ok"}
     todo = [c for c in cells if c.cell_id not in done]
