@@ -11,7 +11,7 @@ import numpy as np
 
 from .methods import REGISTRY, ExperimentConfig
 from .summary import read_results
-from .sweep import DONE_MARKER, Cell, plan_cells, resolve
+from .sweep import DONE_MARKER, Cell, duration, plan_cells, resolve
 
 
 class SweepStatusError(ValueError):
@@ -77,7 +77,7 @@ def format_status(status: dict) -> str:
         lines.append(f"shared builds missing: {', '.join(status['shared_missing'])} (not in the time estimate)")
     if status["left"]:
         eta = status["seconds_left"]
-        lines.append("time left: " + ("unknown (no cell has finished yet)" if eta is None else f"about {eta / 60:.0f} min at the finished cells' pace"))
+        lines.append("time left: " + ("unknown (no cell has finished yet)" if eta is None else f"about {duration(eta)} at the finished cells' pace"))
         lines.append("left: " + ", ".join(status["left"]))
     for cell_id in status["failed"]:
         lines.append(f"failed: {cell_id}")

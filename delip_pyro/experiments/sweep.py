@@ -202,10 +202,11 @@ def cell_line(record: dict, finished: int, total: int, left: int, seconds_per_ce
         what = f"FAILED ({record.get('error', '?').splitlines()[0][:120]})"
     eta = left * seconds_per_cell
     return (f"cell {finished}/{total} {record['cell_id']}: {what}, {record.get('wall_seconds', 0):.0f} s; "
-            f"{left} left, about {_duration(eta)} to go")
+            f"{left} left, about {duration(eta)} to go")
 
 
-def _duration(seconds: float) -> str:
+def duration(seconds: float) -> str:
+    """``seconds`` as "N min" or "H h MM min"."""
     minutes = round(seconds / 60)
     return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{minutes} min"
 
