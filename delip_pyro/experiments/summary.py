@@ -188,9 +188,10 @@ def _write_csv(rows: list[dict], columns, path) -> Path:
     return path
 
 
-QUALITY_COLUMNS = ("cell_id", "variant", "train_episodes", "seed", "mean_return", "model_ok", "doors_found",
-                   "spurious_door_regions", "goal_reward_found", "r2_position", "guide_r2_position",
-                   "heldout_elbo_per_step", "heldout_iwae_per_step", "heldout_log_likelihood_per_step", "elbo_gap_per_step")
+QUALITY_CELL = ("cell_id", "variant", "train_episodes", "seed", "mean_return")
+QUALITY_DIAGNOSTIC = ("doors_found", "spurious_door_regions", "goal_reward_found", "r2_position", "guide_r2_position",
+                      "heldout_elbo_per_step", "heldout_iwae_per_step", "heldout_log_likelihood_per_step", "elbo_gap_per_step")
+QUALITY_COLUMNS = QUALITY_CELL + ("model_ok",) + QUALITY_DIAGNOSTIC
 
 
 def quality_rows(records: list[dict]) -> list[dict]:
@@ -199,8 +200,7 @@ def quality_rows(records: list[dict]) -> list[dict]:
     rows = []
     for r in latest.values():
         q = r["model_quality"]
-        rows.append({**{k: r.get(k) for k in ("cell_id", "variant", "train_episodes", "seed", "mean_return")},
-                     "model_ok": model_ok(q), **{k: q.get(k) for k in QUALITY_COLUMNS[6:]}})
+        rows.append({**{k: r.get(k) for k in QUALITY_CELL}, "model_ok": model_ok(q), **{k: q.get(k) for k in QUALITY_DIAGNOSTIC}})
     rows.sort(key=lambda r: (r["variant"], r["train_episodes"], r["seed"]))
     return rows
 

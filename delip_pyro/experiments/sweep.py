@@ -250,7 +250,8 @@ def run_sweep(
     out.mkdir(parents=True, exist_ok=True)
     # every cell any run of this folder planned: a sweep run one seed at a time is still one sweep
     planned = list(_planned_before(out / "sweep.json") if resume else [])
-    planned += [c.cell_id for c in cells if c.cell_id not in set(planned)]
+    seen = set(planned)
+    planned += [c.cell_id for c in cells if c.cell_id not in seen]
     atomic_write_json(out / "sweep.json", {"config": config_dict, "version": __version__, "cells": len(planned), "planned": planned})
 
     done = {r["cell_id"] for r in read_results(results_path) if r.get("status") == "ok"}
