@@ -18,12 +18,14 @@ class SweepStatusError(ValueError):
     """The folder is not a sweep's; the message says why."""
 
 
-def _config(out: Path) -> ExperimentConfig:
+def _sweep(out: Path) -> tuple[ExperimentConfig, list[Cell] | None]:
+    """The sweep's settings and the cells its runs planned (None: a sweep.json that lists none)."""
     path = out / "sweep.json"
     if not path.exists():
         raise SweepStatusError(f"{out}: no sweep.json, so no sweep has started in this folder")
-    saved = json.loads(path.read_text())["config"]
-    return ExperimentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})
+    sweep = json.loads(path.read_text())
+    config = ExperimentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in sweep["config"].items()})
+    return config, [Cell.from_id(c) for c in sweep["planned"]] if sweep.get("planned") else None
 
 
 def sweep_status(out_dir: str | os.PathLike) -> dict:
@@ -32,9 +34,8 @@ def sweep_status(out_dir: str | os.PathLike) -> dict:
     sweep's ``workers`` (a cell counts at its size's mean where one is timed, else its kind's,
     else the mean of every finished cell)."""
     out = Path(out_dir)
-    config = _config(out)
-    saved = json.loads((out / "sweep.json").read_text()).get("planned")
-    cells = [Cell.from_id(c) for c in saved] if saved else plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
+    config, cells = _sweep(out)
+    cells = cells or plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
     latest = {r["cell_id"]: r for r in read_results(out / "results.jsonl")}
     planned = {c.cell_id for c in cells}
     ok = {k for k, r in latest.items() if r.get("status") == "ok"}
