@@ -18,7 +18,7 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
     # one progress line per finished cell, counting down to the last
     assert len(lines) == 12 and lines[-1].startswith("cell 12/12 ") and "0 left, about 0 min to go" in lines[-1]
     assert all("return " in x for x in lines)
-    for name in ("results.jsonl", "summary.csv", "model_quality.csv", "comparison.csv", "return_regret.png", "sweep.json"):
+    for name in ("results.jsonl", "summary.csv", "model_quality.csv", "comparison.csv", "moved_goal.csv", "return_regret.png", "sweep.json"):
         assert (out / name).exists(), name
     records = read_results(out / "results.jsonl")
     # 2 variants x (delip, drqn at 2 sizes + oracle + random)
@@ -120,6 +120,26 @@ def test_the_moved_goal_reuses_the_pretraining_and_is_scored_on_its_own_goal(tmp
     goals = {cid: r["config"]["env"]["goal_door"] for cid, r in records.items()}
     assert goals["changed-reward/delip/n10/s0"] == goals["changed-reward/oracle/ref/s0"] == ExperimentConfig().changed_goal_door == 1
     assert goals["rewards-only/delip/n10/s0"] == 2
+    (row,) = list(csv.DictReader((out / "moved_goal.csv").open()))  # DELIP at 10 episodes, one seed
+    assert (row["method"], row["train_episodes"], row["n_pairs"]) == ("delip", "10", "1")
+    moved, standard = records["changed-reward/delip/n10/s0"]["mean_return"], records["rewards-only/delip/n10/s0"]["mean_return"]
+    assert float(row["mean_difference"]) == pytest.approx(moved - standard)
+
+
+def test_summarise_rebuilds_the_tables_from_the_records_and_runs_nothing(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(["--preset", "tiny", "--out", str(out), "--no-progress", "--exp-eval-episodes", "2", "--exp-methods", "oracle", "random"]) == 0
+    tables = {name: (out / name).read_text() for name in ("summary.csv", "model_quality.csv", "comparison.csv", "moved_goal.csv")}
+    records = (out / "results.jsonl").read_text()
+    for name in tables:
+        (out / name).unlink()
+    (out / "return_regret.png").unlink()
+    assert main(["--summarise", str(out)]) == 0
+    assert {name: (out / name).read_text() for name in tables} == tables
+    assert (out / "return_regret.png").exists() and (out / "results.jsonl").read_text() == records
+    capsys.readouterr()
+    assert main(["--summarise", str(tmp_path / "nothing")]) == 2
+    assert "no results.jsonl here" in capsys.readouterr().err
 
 
 def test_status_prices_a_cell_left_at_its_own_size(tmp_path):

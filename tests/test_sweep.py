@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from delip_pyro.experiments.summary import comparison_rows, quality_rows, read_results, summarise, write_summary_csv
+from delip_pyro.experiments.summary import comparison_rows, moved_goal_rows, quality_rows, read_results, summarise, write_summary_csv
 from delip_pyro.experiments.sweep import MethodSpec, plan_cells, run_sweep
 
 REG = {
@@ -122,6 +122,24 @@ def test_comparison_pairs_delip_and_drqn_by_seed_and_reads_each_model():
     assert summary[("delip", 100)]["model_ok_rate"] == pytest.approx(2 / 3)
     assert summary[("delip", 100)]["mean_elbo_gap"] == pytest.approx(2.5 / 3)
     assert summary[("drqn", 100)]["model_ok_rate"] is None
+
+
+def test_moved_goal_pairs_each_method_with_its_standard_goal_by_seed():
+    def rec(variant, method, seed, ret, n=400):
+        return {"cell_id": f"{variant}/{method}/n{n}/s{seed}", "variant": variant, "method": method, "train_episodes": n,
+                "seed": seed, "mean_return": ret, "mean_regret": 90.0 - ret, "status": "ok"}
+
+    recs = [rec("rewards-only", "delip", 0, 85.0), rec("rewards-only", "delip", 1, 80.0), rec("rewards-only", "delip", 2, 84.0),
+            rec("changed-reward", "delip", 0, 83.0), rec("changed-reward", "delip", 1, 60.0),  # seed 2 not run yet
+            rec("rewards-only", "drqn", 0, 70.0), rec("changed-reward", "drqn", 0, 40.0),
+            rec("full-env", "delip", 0, 89.0), {**rec("changed-reward", "delip", 2, 0.0), "status": "error"}]
+    rows = {r["method"]: r for r in moved_goal_rows(recs)}
+    assert set(rows) == {"delip", "drqn"}
+    d = np.array([-2.0, -20.0])
+    assert rows["delip"]["n_pairs"] == 2 and rows["delip"]["mean_difference"] == pytest.approx(d.mean())
+    assert rows["delip"]["stderr_difference"] == pytest.approx(d.std(ddof=1) / math.sqrt(2))
+    assert rows["delip"]["within_10"] == 1 and rows["delip"]["mean_standard"] == pytest.approx(82.5)
+    assert rows["drqn"]["within_10"] == 0 and math.isnan(rows["drqn"]["stderr_difference"])
 
 
 @pytest.mark.slow

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..config import add_dataclass_arguments
 from ..experiments.methods import PRESETS, REGISTRY, ExperimentConfig, preset
-from ..experiments.sweep import plan_cells, run_sweep
+from ..experiments.sweep import plan_cells, run_sweep, write_summaries
 from . import CommandError, check_writable_folder
 from . import main as cli_main
 
@@ -20,6 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="starting settings (default: quick)")
     p.add_argument("--out", help="the sweep's folder (results.jsonl, summary.csv, figures)")
     p.add_argument("--status", metavar="OUT", help="summarise the sweep in folder OUT (cells finished, failed, left, time left) and run nothing")
+    p.add_argument("--summarise", metavar="OUT", help="rebuild the tables and figure of the sweep in folder OUT from its results.jsonl and run nothing")
     p.add_argument("--seed", type=int, default=None, help="run this one seed (overrides --exp-seeds)")
     p.add_argument("--resume", action="store_true", help="continue a sweep in --out: finished cells are kept")
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="local process pool or a Ray cluster")
@@ -53,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
 
         print(format_status(sweep_status(args.status)))  # a folder with no sweep: a ValueError, one line
         return 0
+    if args.summarise is not None:
+        return _summarise(Path(args.summarise))
     if args.out is None:
         raise CommandError("--out is required (the sweep's folder), or --status OUT to summarise one")
     check_writable_folder(args.out)
@@ -72,6 +75,18 @@ def run(args: argparse.Namespace) -> int:
     if outcome.figure:
         print(f"figure:  {outcome.figure}")
     return 1 if outcome.failed else 0
+
+
+def _summarise(out: Path) -> int:
+    """``--summarise OUT``: the tables and figure of a sweep folder, rebuilt from its records."""
+    if not (out / "results.jsonl").is_file():
+        raise CommandError(f"{out}: no results.jsonl here, so there is no sweep to summarise")
+    check_writable_folder(out)
+    rows, figure = write_summaries(out)
+    print(f"summary: {out / 'summary.csv'} ({len(rows)} rows)")
+    if figure:
+        print(f"figure:  {figure}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

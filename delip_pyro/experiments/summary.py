@@ -172,6 +172,38 @@ def comparison_rows(records: list[dict], a: str = "delip", b: str = "drqn") -> l
     return rows
 
 
+MOVED_GOAL_COLUMNS = ("method", "train_episodes", "n_pairs", "mean_standard", "mean_moved", "mean_difference",
+                      "stderr_difference", "within_10")
+
+
+def moved_goal_rows(records: list[dict], standard: str = "rewards-only", moved: str = "changed-reward") -> list[dict]:
+    """The moved goal against the standard goal per (method, size), paired by seed (both start from
+    the seed's pretraining and learn from rewarded episodes of the same size): the mean of
+    ``moved - standard`` with its standard error over seeds, and the seeds within 10 of the standard."""
+    latest = {r["cell_id"]: r for r in records if r.get("status", "ok") == "ok"}
+    by = defaultdict(dict)
+    for r in latest.values():
+        if r["variant"] in (standard, moved) and r.get("train_episodes") is not None:
+            by[(r["method"], r["train_episodes"], r["seed"])][r["variant"]] = r["mean_return"]
+    groups = defaultdict(list)
+    for (method, n, _seed), pair in by.items():
+        if standard in pair and moved in pair:
+            groups[(method, n)].append((pair[standard], pair[moved]))
+    rows = []
+    for (method, n), pairs in sorted(groups.items()):
+        s, m = (np.array(x, float) for x in zip(*pairs))
+        d = m - s
+        rows.append({"method": method, "train_episodes": n, "n_pairs": len(pairs), "mean_standard": float(s.mean()),
+                     "mean_moved": float(m.mean()), "mean_difference": float(d.mean()), "stderr_difference": _stderr(d),
+                     "within_10": int((d >= -10).sum())})
+    return rows
+
+
+def write_moved_goal_csv(rows: list[dict], path: str | os.PathLike) -> Path:
+    """``moved_goal.csv``: the moved goal against the standard goal, paired by seed."""
+    return _write_csv(rows, MOVED_GOAL_COLUMNS, path)
+
+
 def write_comparison_csv(rows: list[dict], path: str | os.PathLike) -> Path:
     """``comparison.csv``: DELIP against DRQN, paired by seed."""
     return _write_csv(rows, COMPARISON_COLUMNS, path)
@@ -231,6 +263,9 @@ def plot_summary(rows: list[dict], path: str | os.PathLike, title: str | None = 
         sizes = sorted({r["train_episodes"] for r in vrows if r["train_episodes"] is not None})
         for i, (key, label) in enumerate((("return", "mean return"), ("regret", "mean regret"))):
             ax = axes[i, j]
+            if sizes:  # set before the reference lines, so that a single size gives a usable axis
+                ax.set_xscale("log")
+                ax.set_xlim(min(sizes) / 1.5, max(sizes) * 1.5)
             for method in sorted({r["method"] for r in vrows}):
                 mrows = sorted(
                     (r for r in vrows if r["method"] == method),
@@ -248,8 +283,6 @@ def plot_summary(rows: list[dict], path: str | os.PathLike, title: str | None = 
                 else:
                     x = [r["train_episodes"] for r in mrows]
                     ax.errorbar(x, y, yerr=e, marker="o", capsize=3, color=color, label=method)
-            if sizes:
-                ax.set_xscale("log")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
             if i == 0:

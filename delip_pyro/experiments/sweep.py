@@ -23,8 +23,8 @@ from tqdm.auto import tqdm
 
 from .. import __version__
 from ..io import atomic_write_json
-from .summary import (comparison_rows, plot_summary, quality_rows, read_results, summarise, write_comparison_csv,
-                      write_quality_csv, write_summary_csv)
+from .summary import (comparison_rows, moved_goal_rows, plot_summary, quality_rows, read_results, summarise,
+                      write_comparison_csv, write_moved_goal_csv, write_quality_csv, write_summary_csv)
 
 VARIANTS = ("full-env", "rewards-only", "changed-reward")
 
@@ -325,10 +325,19 @@ def run_sweep(
     finally:
         executor.close()
 
-    records = read_results(results_path)
+    rows, figure = write_summaries(out)
+    return SweepOutcome(out, ran, skipped, failed, rows, figure)
+
+
+def write_summaries(out_dir: str | os.PathLike) -> tuple[list[dict], Path | None]:
+    """Rebuild a sweep folder's tables (``summary.csv``, ``model_quality.csv``, ``comparison.csv``,
+    ``moved_goal.csv``) and its figure from its ``results.jsonl``; returns the summary rows and the figure."""
+    out = Path(out_dir)
+    records = read_results(out / "results.jsonl")
     rows = summarise(records)
     write_summary_csv(rows, out / "summary.csv")
     write_quality_csv(quality_rows(records), out / "model_quality.csv")
     write_comparison_csv(comparison_rows(records), out / "comparison.csv")
+    write_moved_goal_csv(moved_goal_rows(records), out / "moved_goal.csv")
     figure = plot_summary(rows, out / "return_regret.png") if rows else None
-    return SweepOutcome(out, ran, skipped, failed, rows, figure)
+    return rows, figure
