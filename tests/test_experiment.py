@@ -100,6 +100,14 @@ def test_presets_and_bad_settings():
     assert set(paper.methods) == {"delip", "drqn", "oracle", "random"}
     assert paper.delip_max_steps > 0 and paper.delip_pretrain_max_steps > 0 and paper.drqn_max_epochs > 0
     assert paper.delip_time_budget_s == paper.delip_pretrain_time_budget_s == paper.drqn_time_limit_s == 0
+    # the reward fit has its own budget; unset, it is the full fit's
+    from delip_pyro.experiments.methods import _delip_train_config
+
+    steps = {m: _delip_train_config(paper, m).max_steps for m in ("full", "pretrain", "rewards-only")}
+    assert steps == {"full": 400, "pretrain": 432, "rewards-only": 800}
+    assert _delip_train_config(preset("quick"), "rewards-only").max_steps == preset("quick").delip_max_steps
+    with pytest.raises(ValueError, match="delip_reward_max_steps must be >= 0"):
+        ExperimentConfig(delip_reward_max_steps=-1)
     with pytest.raises(ValueError, match="unknown methods"):
         ExperimentConfig(methods=("delip", "ppo"))
     with pytest.raises(ValueError, match="unknown variants"):

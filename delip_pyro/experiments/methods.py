@@ -43,6 +43,9 @@ class ExperimentConfig:
     delip_max_epochs: int = 10000
     delip_max_steps: int = 0  # SVI steps per training run (0: none); unlike the time budgets, load-independent
     delip_pretrain_max_steps: int = 0
+    # the Rewards-Only reward fit's SVI steps (0: delip_max_steps); it needs more than the full fit's
+    # 400 (docs/findings.md#does-longer-training-change-a-cell)
+    delip_reward_max_steps: int = 0
     delip_time_budget_s: float = 900.0  # per training run (a cell, or a seed's pretraining)
     delip_pretrain_time_budget_s: float = 900.0
     delip_init: str = "grid-em"  # the model's start (InitConfig.method): "grid-em" or "random"
@@ -74,6 +77,9 @@ class ExperimentConfig:
         for name in ("eval_episodes", "pretrain_episodes", "simulations", "rollout_depth", "particles", "workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("delip_max_steps", "delip_pretrain_max_steps", "delip_reward_max_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (0: no step limit, or for the reward fit: delip_max_steps), got {getattr(self, name)}")
         if self.quality_episodes < 0:
             raise ValueError(f"quality_episodes must be >= 0 (0: skip the diagnostic), got {self.quality_episodes}")
 
@@ -86,13 +92,15 @@ class ExperimentConfig:
 PRESETS: dict[str, dict] = {
     # the paper's protocol (3 seeds, 100 evaluation episodes, 2,000 simulations, 1,000 particles,
     # 8,000 pretraining episodes, every variant) on 6 sizes, with training bounded by steps so that
-    # no result depends on the machine's load; DELIP trains as `delip train` does by default
-    # (docs/findings.md#the-paper-experiment: its cost and why these budgets)
+    # no result depends on the machine's load; DELIP trains as `delip train` does by default, but
+    # for a longer Rewards-Only reward fit (docs/findings.md#the-paper-experiment: its cost and why
+    # these budgets)
     "paper": {
         "variants": ("full-env", "rewards-only", "changed-reward"),
         "train_episodes": (25, 50, 100, 400, 1600, 8000),
         "delip_max_steps": 400,
         "delip_pretrain_max_steps": 432,
+        "delip_reward_max_steps": 800,
         "delip_time_budget_s": 0.0,
         "delip_pretrain_time_budget_s": 0.0,
         "drqn_time_limit_s": 0.0,
@@ -202,8 +210,9 @@ def _delip_train_config(config: ExperimentConfig, mode: str):
     from ..inference.training import TrainConfig
 
     pre = mode == "pretrain"
+    steps = {"pretrain": config.delip_pretrain_max_steps, "rewards-only": config.delip_reward_max_steps or config.delip_max_steps}
     return TrainConfig(mode=mode, max_epochs=config.delip_max_epochs, reward_states=config.delip_reward_states,
-                       max_steps=config.delip_pretrain_max_steps if pre else config.delip_max_steps,
+                       max_steps=steps.get(mode, config.delip_max_steps),
                        time_budget_s=config.delip_pretrain_time_budget_s if pre else config.delip_time_budget_s)
 
 
