@@ -147,21 +147,27 @@ COMPARISON_COLUMNS = ("variant", "train_episodes", "n_pairs", "mean_delip", "mea
                       "stderr_difference", "delip_ahead", "delip_model_ok")
 
 
+def _paired(records: list[dict], side: str, sides: tuple[str, str], group: str) -> dict[tuple, list[dict]]:
+    """Finished cells paired by seed: for each ``(r[group], train_episodes)``, one ``{r[side]: record}``
+    per seed that has a cell of both ``sides`` (e.g. side "method", sides ("delip", "drqn"))."""
+    latest = {r["cell_id"]: r for r in records if r.get("status", "ok") == "ok"}
+    by = defaultdict(dict)
+    for r in latest.values():
+        if r[side] in sides and r.get("train_episodes") is not None:
+            by[(r[group], r["train_episodes"], r["seed"])][r[side]] = r
+    groups = defaultdict(list)
+    for (g, n, _seed), pair in by.items():
+        if all(k in pair for k in sides):
+            groups[(g, n)].append(pair)
+    return dict(sorted(groups.items()))
+
+
 def comparison_rows(records: list[dict], a: str = "delip", b: str = "drqn") -> list[dict]:
     """DELIP against DRQN per (variant, size), paired by seed (both learn from the same episodes and
     are scored on the same ones): the mean difference of returns with its standard error over
     seeds, the seeds on which DELIP is ahead, and those on which DELIP's model found the world."""
-    latest = {r["cell_id"]: r for r in records if r.get("status", "ok") == "ok"}
-    by = defaultdict(dict)
-    for r in latest.values():
-        if r["method"] in (a, b) and r.get("train_episodes") is not None:
-            by[(r["variant"], r["train_episodes"], r["seed"])][r["method"]] = r
-    groups = defaultdict(list)
-    for (variant, n, _seed), pair in by.items():
-        if a in pair and b in pair:
-            groups[(variant, n)].append(pair)
     rows = []
-    for (variant, n), pairs in sorted(groups.items()):
+    for (variant, n), pairs in _paired(records, "method", (a, b), "variant").items():
         ra = np.array([p[a]["mean_return"] for p in pairs], float)
         rb = np.array([p[b]["mean_return"] for p in pairs], float)
         ok = [model_ok(p[a]["model_quality"]) for p in pairs if p[a].get("model_quality")]
@@ -180,18 +186,10 @@ def moved_goal_rows(records: list[dict], standard: str = "rewards-only", moved: 
     """The moved goal against the standard goal per (method, size), paired by seed (both start from
     the seed's pretraining and learn from rewarded episodes of the same size): the mean of
     ``moved - standard`` with its standard error over seeds, and the seeds within 10 of the standard."""
-    latest = {r["cell_id"]: r for r in records if r.get("status", "ok") == "ok"}
-    by = defaultdict(dict)
-    for r in latest.values():
-        if r["variant"] in (standard, moved) and r.get("train_episodes") is not None:
-            by[(r["method"], r["train_episodes"], r["seed"])][r["variant"]] = r["mean_return"]
-    groups = defaultdict(list)
-    for (method, n, _seed), pair in by.items():
-        if standard in pair and moved in pair:
-            groups[(method, n)].append((pair[standard], pair[moved]))
     rows = []
-    for (method, n), pairs in sorted(groups.items()):
-        s, m = (np.array(x, float) for x in zip(*pairs))
+    for (method, n), pairs in _paired(records, "variant", (standard, moved), "method").items():
+        s = np.array([p[standard]["mean_return"] for p in pairs], float)
+        m = np.array([p[moved]["mean_return"] for p in pairs], float)
         d = m - s
         rows.append({"method": method, "train_episodes": n, "n_pairs": len(pairs), "mean_standard": float(s.mean()),
                      "mean_moved": float(m.mean()), "mean_difference": float(d.mean()), "stderr_difference": _stderr(d),
