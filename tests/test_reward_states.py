@@ -80,7 +80,9 @@ def test_rewards_only_at_the_posterior_finds_the_goal_where_the_guide_does_not(p
     held = collect_random(100, seed=99, n_steps=100)
     found = {}
     for states in ("posterior", "guide"):
-        cfg = TrainConfig(mode="rewards-only", reward_states=states, max_steps=200, batch_size=50, lr=1e-2, patience=0)
+        # the default fit's 400 steps (8 redraws of the paths): at 200 the goal's reward could still leak to a
+        # look-alike door (goal peak 0.78, goal test failed; docs/findings.md#does-longer-training-change-a-cell)
+        cfg = TrainConfig(mode="rewards-only", reward_states=states, max_steps=400, batch_size=50, lr=1e-2, patience=0)
         Trainer(rewarded, tmp_path / f"{states}.pt", seed=1, config=cfg, pretrained=path, progress=False).run()
         model, guide, ck = load_model_and_guide(tmp_path / f"{states}.pt")
         assert ck["train_config"]["reward_states"] == states
