@@ -39,7 +39,7 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    config = preset("paper", delip_max_steps=args.steps)
+    config = preset("paper", delip_reward_max_steps=args.steps)
     base = methods._delip_train_config
     methods._delip_train_config = lambda c, mode: replace(base(c, mode), reward_redraw_steps=args.redraw_steps)
     cell = Cell(args.variant, "delip", args.episodes, args.seed)
