@@ -9,7 +9,7 @@ from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.diagnostics.alignment import align
 from delip_pyro.inference.guide import DelipGuide, GuideConfig
 from delip_pyro.inference.init.exact_guide import GridPosterior, exact_log_likelihood, fit_guide_to_posterior, latent_grid
-from delip_pyro.inference.init.grid_hmm import backward_messages, forward, move_matrices, sample_paths, smooth
+from delip_pyro.inference.init.grid_hmm import backward_messages, forward, model_on_grid, move_matrices, sample_path_sets, sample_paths, smooth
 from delip_pyro.inference.model import DelipModel, ModelConfig
 from delip_pyro.testing import fit_reference_model
 
@@ -44,6 +44,42 @@ def test_sampled_paths_follow_the_smoothing_marginals():
     cells = sample_paths(alpha.expand(n, -1, -1), P, act.expand(n, -1), torch.Generator().manual_seed(1))
     freq = torch.stack([torch.bincount(cells[:, t], minlength=len(grid)) for t in range(act.shape[1])]).double() / n
     assert (freq - gamma[0]).abs().max() < 0.02
+
+
+def test_path_sets_follow_the_joint_smoothing_posterior():
+    grid, log_p0, P, log_e, act = _tiny_hmm(B=2)
+    _, gamma = smooth(log_p0, P, log_e, act)
+    _, alpha = forward(log_p0, P, log_e, act)
+    n = 20000
+    cells = sample_path_sets(alpha, P, act, n, torch.Generator().manual_seed(1))
+    assert cells.shape == (2, n, act.shape[1])
+    G = len(grid)
+    for b in range(2):
+        freq = torch.stack([torch.bincount(cells[b, :, t], minlength=G) for t in range(act.shape[1])]).double() / n
+        assert (freq - gamma[b]).abs().max() < 0.02
+        # consecutive steps jointly: p(s_t, s_t+1) = gamma_t+1(j) alpha_t(i) P(i, j) / sum_i alpha_t(i) P(i, j)
+        t = 2
+        back = alpha[b, t][:, None] * P[act[b, t]]
+        joint = back / back.sum(0, keepdim=True) * gamma[b, t + 1][None, :]
+        pairs = torch.bincount(cells[b, :, t] * G + cells[b, :, t + 1], minlength=G * G).double().view(G, G) / n
+        assert (pairs - joint).abs().max() < 0.015
+    again = sample_path_sets(alpha, P, act, n, torch.Generator().manual_seed(1))
+    assert torch.equal(cells, again)  # a generator's seed, the same paths
+
+
+def test_grid_emissions_are_the_gaussian_log_densities():
+    data = collect_random(6, seed=0, n_steps=20)
+    model = DelipModel(ModelConfig(hidden_dim=16))
+    obs, act, rew = data_tensors(data)
+    grid = latent_grid(model, 41)
+    _, _, log_e = model_on_grid(model, grid, obs.double(), act, rew.double())
+    g = grid[:, None].to(torch.float32)
+    o_loc, o_scale = (v.double() for v in model.observation_params(g))
+    expected = torch.distributions.Normal(o_loc, o_scale).log_prob(obs.double()[:, :, None, :]).sum(-1)
+    r_loc, r_scale = model.reward_params(g.repeat(3, 1), torch.arange(3).repeat_interleave(41))
+    r_loc, r_scale = r_loc.view(3, 41).double(), r_scale.view(3, 41).double()
+    expected = expected + torch.distributions.Normal(r_loc[act], r_scale[act]).log_prob(rew.double()[..., None])
+    assert torch.allclose(log_e, expected, rtol=1e-10, atol=1e-9)
 
 
 def test_smoother_combiner_scores_all_steps_at_once_as_step_by_step():

@@ -6,6 +6,8 @@ The probes use it to separate the model's likelihood landscape from amortised in
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -47,12 +49,29 @@ def model_on_grid(model, grid: torch.Tensor, obs: torch.Tensor, act: torch.Tenso
     loc = torch.stack([m[0][:, 0] for m in moves]).to(grid.dtype)  # [A, G]
     P = gaussian_moves(grid, loc, resolvable_scale(grid, torch.stack([m[1][:, 0] for m in moves]).to(grid.dtype)))
     o_loc, o_scale = (v.to(grid.dtype) for v in model.observation_params(g))
-    log_e = torch.distributions.Normal(o_loc, o_scale).log_prob(obs.to(grid.dtype)[:, :, None, :]).sum(-1)
+    log_e = _gaussian_terms(obs.to(grid.dtype)) @ _gaussian_weights(o_loc.T, o_scale.T)
     if rew is not None:
         r_loc, r_scale = model.reward_params(g.repeat(A, 1), torch.arange(A).repeat_interleave(G))
         r_loc, r_scale = r_loc.view(A, G).to(grid.dtype), r_scale.view(A, G).to(grid.dtype)
-        log_e = log_e + torch.distributions.Normal(r_loc[act], r_scale[act]).log_prob(rew.to(grid.dtype)[..., None])
+        # each step reads its own action's row: the action's one-hot spreads the terms over A blocks
+        one_hot = torch.nn.functional.one_hot(act, A).to(grid.dtype)
+        terms = (_gaussian_terms(rew.to(grid.dtype)[..., None])[..., :, None] * one_hot[..., None, :]).flatten(-2)
+        log_e = log_e + terms @ _gaussian_weights(r_loc, r_scale).view(3, A, G).flatten(0, 1)
     return log_p0, P, log_e
+
+
+def _gaussian_terms(x: torch.Tensor) -> torch.Tensor:
+    """``x [..., K]`` -> ``[..., 3K]``: ``(x^2, x, 1)`` per coordinate, what :func:`_gaussian_weights` weighs."""
+    return torch.cat([x * x, x, torch.ones_like(x)], -1)
+
+
+def _gaussian_weights(loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """``loc, scale [K, G]`` -> ``W [3K, G]`` with ``_gaussian_terms(x) @ W = sum_k log N(x_k; loc[k, g], scale[k, g])``:
+    the square expanded, so that every step is scored on the whole grid by one matrix product
+    (the broadcast log-density over ``[B, T, G, K]`` was 15x slower)."""
+    prec = scale.pow(-2)
+    const = -0.5 * loc * loc * prec - scale.log() - 0.5 * math.log(2 * math.pi)
+    return torch.cat([-0.5 * prec, loc * prec, const], 0)
 
 
 def _flush(x: torch.Tensor, tiny: float = 1e-150) -> torch.Tensor:
@@ -146,11 +165,34 @@ def sample_paths(alpha: torch.Tensor, P: torch.Tensor, act: torch.Tensor, genera
 
 
 @torch.no_grad()
+def sample_path_sets(alpha: torch.Tensor, P: torch.Tensor, act: torch.Tensor, n_paths: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``n_paths`` paths per episode ``[B, n_paths, T]`` drawn at once by backward sampling, as
+    :func:`sample_paths` draws one: every path of every episode is a row of one inverse-CDF draw per
+    step (``n_paths`` calls of :func:`sample_paths` took 5x longer, mostly in ``torch.multinomial``)."""
+    B, T, G = alpha.shape
+    P_cols = P.transpose(1, 2).contiguous()  # [a, j, i] = P[a, i, j]: a column as a row
+    idx = torch.empty(B, n_paths, T, dtype=torch.long)
+    idx[:, :, -1] = _inverse_cdf(alpha[:, -1, None, :].expand(B, n_paths, G), generator)
+    for t in range(T - 2, -1, -1):
+        w = alpha[:, t, None, :] * P_cols[act[:, t, None], idx[:, :, t + 1]]  # [B, n_paths, G]
+        idx[:, :, t] = _inverse_cdf(w, generator)
+    return idx
+
+
+def _inverse_cdf(w: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """One index per row of the unnormalised weights ``w [..., G]``, drawn in proportion to ``w + 1e-30``
+    (as ``torch.multinomial`` draws from ``w + 1e-30`` in :func:`sample_paths`) -> ``[...]``."""
+    c = (w + 1e-30).cumsum(-1)
+    u = torch.rand(c.shape[:-1] + (1,), generator=generator, dtype=c.dtype) * c[..., -1:]
+    return torch.searchsorted(c, u, right=True)[..., 0].clamp_max(w.shape[-1] - 1)
+
+
+@torch.no_grad()
 def posterior_cells(model, grid: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor | None, n_paths: int,
                     generator: torch.Generator | None = None) -> torch.Tensor:
     """``n_paths`` grid paths ``[B, n_paths, T]`` (cell indices) per episode from ``model``'s exact
-    posterior on ``grid``: :func:`model_on_grid`, :func:`forward`, then :func:`sample_paths` (``generator``
+    posterior on ``grid``: :func:`model_on_grid`, :func:`forward`, then :func:`sample_path_sets` (``generator``
     None: torch's global one)."""
     log_p0, P, log_e = model_on_grid(model, grid, obs.double(), act, None if rew is None else rew.double())
     alpha = forward(log_p0, P, log_e, act)[1]
-    return torch.stack([sample_paths(alpha, P, act, generator) for _ in range(n_paths)], 1)
+    return sample_path_sets(alpha, P, act, n_paths, generator)
