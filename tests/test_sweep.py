@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from delip_pyro.experiments.summary import comparison_rows, moved_goal_rows, quality_rows, read_results, summarise, write_summary_csv
+from delip_pyro.experiments.summary import comparison_rows, moved_goal_rows, plot_summary, quality_rows, read_results, summarise, write_summary_csv
 from delip_pyro.experiments.sweep import MethodSpec, plan_cells, run_sweep
 
 REG = {
@@ -157,3 +157,16 @@ def test_sweep_on_a_local_ray_cluster(tmp_path):
         assert (tmp_path / "sweep" / "summary.csv").exists()
     finally:
         ray.shutdown()
+
+
+def test_the_figure_has_a_panel_per_variant_in_the_papers_order(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+
+    closed = []
+    monkeypatch.setattr(plt, "close", closed.append)  # keep the figure to read its panels
+    recs = [{"cell_id": f"{v}/delip/n100/s0", "variant": v, "method": "delip", "train_episodes": 100, "seed": 0,
+             "mean_return": 80.0, "mean_regret": 10.0, "returns": [79.0, 81.0], "regrets": [9.0, 11.0], "status": "ok"}
+            for v in ("changed-reward", "rewards-only", "full-env")]
+    plot_summary(summarise(recs), tmp_path / "f.png")
+    (fig,) = closed
+    assert [ax.get_title() for ax in fig.axes[:3]] == ["full-env", "rewards-only", "changed-reward"]

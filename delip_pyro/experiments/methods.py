@@ -21,7 +21,8 @@ import numpy as np
 
 from ..data import collect_random
 from ..envs import DoorsConfig
-from .sweep import VARIANTS, Cell, Dependency, MethodSpec
+from .summary import VARIANTS
+from .sweep import Cell, Dependency, MethodSpec
 
 EVAL_SEED_OFFSET = 10_000
 

@@ -13,6 +13,9 @@ import numpy as np
 
 from ..io import atomic_path
 
+# the experiment's variants, in the paper's order (the figure's panels follow it)
+VARIANTS = ("full-env", "rewards-only", "changed-reward")
+
 SUMMARY_COLUMNS = (
     "variant",
     "method",
@@ -251,7 +254,7 @@ def plot_summary(rows: list[dict], path: str | os.PathLike, title: str | None = 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    variants = sorted({r["variant"] for r in rows})
+    variants = sorted({r["variant"] for r in rows}, key=lambda v: (VARIANTS.index(v) if v in VARIANTS else len(VARIANTS), v))
     if not variants:
         raise ValueError("nothing to plot: the summary has no rows")
     fig, axes = plt.subplots(2, len(variants), figsize=(5 * len(variants), 7), squeeze=False, sharex="col")

@@ -26,8 +26,6 @@ from ..io import atomic_write_json
 from .summary import (comparison_rows, moved_goal_rows, plot_summary, quality_rows, read_results, summarise,
                       write_comparison_csv, write_moved_goal_csv, write_quality_csv, write_summary_csv)
 
-VARIANTS = ("full-env", "rewards-only", "changed-reward")
-
 
 @dataclass(frozen=True)
 class Cell:
