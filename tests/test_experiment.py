@@ -164,3 +164,17 @@ def test_status_prices_a_cell_left_at_its_own_size(tmp_path):
     status = sweep_status(tmp_path)
     assert status["left"] == ["full-env/drqn/n20/s1"]
     assert status["seconds_left"] == 100.0  # seed 0's cell of that size, not the kind's mean of 40
+
+
+def test_status_names_only_the_shared_builds_that_cells_left_need(tmp_path):
+    from dataclasses import asdict
+
+    from delip_pyro.experiments.status import sweep_status
+
+    config = preset("tiny", variants=("rewards-only",), methods=("drqn",), train_episodes=(10,), seeds=(0, 1))
+    (tmp_path / "sweep.json").write_text(json.dumps({"config": asdict(config)}))
+    (tmp_path / "results.jsonl").write_text(json.dumps(
+        {"cell_id": "rewards-only/drqn/n10/s0", "variant": "rewards-only", "method": "drqn", "train_episodes": 10,
+         "seed": 0, "status": "ok", "wall_seconds": 5.0}) + "\n")
+    status = sweep_status(tmp_path)  # seed 0's pretraining is gone from shared/, but no cell left needs it
+    assert status["left"] == ["rewards-only/drqn/n10/s1"] and status["shared_missing"] == ["drqn-pretrain-s1"]

@@ -29,10 +29,10 @@ def _sweep(out: Path) -> tuple[ExperimentConfig, list[Cell] | None]:
 
 
 def sweep_status(out_dir: str | os.PathLike) -> dict:
-    """Cells planned, finished, failed and left; shared builds done and missing; the mean wall
-    seconds per (variant, method) of the finished cells, and from them the time left at the
-    sweep's ``workers`` (a cell counts at its size's mean where one is timed, else its kind's,
-    else the mean of every finished cell)."""
+    """Cells planned, finished, failed and left; shared builds done, and those missing that a cell
+    left needs; the mean wall seconds per (variant, method) of the finished cells, and from them
+    the time left at the sweep's ``workers`` (a cell counts at its size's mean where one is timed,
+    else its kind's, else the mean of every finished cell)."""
     out = Path(out_dir)
     config, cells = _sweep(out)
     cells = cells or plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
@@ -52,11 +52,13 @@ def sweep_status(out_dir: str | os.PathLike) -> dict:
     fallback = float(np.mean(every)) if every else None
     # a cell's cost grows with its data: its own size's pace where another seed has timed it
     todo_seconds = [mean_sized.get((c.variant, c.method, c.train_episodes), mean.get((c.variant, c.method), fallback)) for c in left]
-    deps = {}
+    deps, needed = {}, set()  # every planned cell's builds; those the cells left still need
     for c in cells:
         spec = REGISTRY[c.method]
         for d in resolve(spec.needs)(c, config) if spec.needs else []:
             deps[d.key] = (out / "shared" / d.key / DONE_MARKER).exists()
+            if c.cell_id not in ok:
+                needed.add(d.key)
     return {
         "out": str(out),
         "cells": len(cells),
@@ -64,7 +66,7 @@ def sweep_status(out_dir: str | os.PathLike) -> dict:
         "failed": failed,
         "left": [c.cell_id for c in left],
         "shared_built": sorted(k for k, v in deps.items() if v),
-        "shared_missing": sorted(k for k, v in deps.items() if not v),
+        "shared_missing": sorted(k for k in needed if not deps[k]),  # a build no cell left needs is not missing
         "mean_wall_seconds": {f"{v}/{m}": round(s, 1) for (v, m), s in sorted(mean.items())},
         "seconds_left": None if None in todo_seconds else round(sum(todo_seconds) / max(1, min(config.workers, os.cpu_count() or 1)), 1),
     }
