@@ -56,7 +56,7 @@ def model_on_grid(model, grid: torch.Tensor, obs: torch.Tensor, act: torch.Tenso
         # each step reads its own action's row: the action's one-hot spreads the terms over A blocks
         one_hot = torch.nn.functional.one_hot(act, A).to(grid.dtype)
         terms = (_gaussian_terms(rew.to(grid.dtype)[..., None])[..., :, None] * one_hot[..., None, :]).flatten(-2)
-        log_e = log_e + terms @ _gaussian_weights(r_loc, r_scale).view(3, A, G).flatten(0, 1)
+        log_e = log_e + terms @ _gaussian_weights(r_loc, r_scale)  # rows (term, action), as terms' columns
     return log_p0, P, log_e
 
 
@@ -168,7 +168,7 @@ def sample_paths(alpha: torch.Tensor, P: torch.Tensor, act: torch.Tensor, genera
 def sample_path_sets(alpha: torch.Tensor, P: torch.Tensor, act: torch.Tensor, n_paths: int, generator: torch.Generator | None = None) -> torch.Tensor:
     """``n_paths`` paths per episode ``[B, n_paths, T]`` drawn at once by backward sampling, as
     :func:`sample_paths` draws one: every path of every episode is a row of one inverse-CDF draw per
-    step (``n_paths`` calls of :func:`sample_paths` took 5x longer, mostly in ``torch.multinomial``)."""
+    step (``n_paths`` calls of :func:`sample_paths` took 6x longer, mostly in ``torch.multinomial``)."""
     B, T, G = alpha.shape
     P_cols = P.transpose(1, 2).contiguous()  # [a, j, i] = P[a, i, j]: a column as a row
     idx = torch.empty(B, n_paths, T, dtype=torch.long)
