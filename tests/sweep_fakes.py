@@ -1,5 +1,7 @@
 """Cheap stand-in methods for testing the sweep engine (importable by spawned workers)."""
 
+import os
+import time
 from pathlib import Path
 
 from delip_pyro.experiments.sweep import Dependency
@@ -21,6 +23,10 @@ def run(cell, config, deps, workdir):
     log = Path(config["log"])
     with open(log / "runs.txt", "a") as f:
         f.write(cell.cell_id + "\n")
+    if config.get("sleep_s"):  # a long cell: its worker's pid for the test to watch
+        with open(log / "pids.txt", "a") as f:
+            f.write(f"{os.getpid()}\n")
+        time.sleep(config["sleep_s"])
     # a cell fails while the log folder holds fail_at.txt naming its size (a fault fixed between runs)
     fail = log / "fail_at.txt"
     if fail.exists() and cell.train_episodes == int(fail.read_text()):

@@ -170,3 +170,42 @@ def test_the_figure_has_a_panel_per_variant_in_the_papers_order(tmp_path, monkey
     plot_summary(summarise(recs), tmp_path / "f.png")
     (fig,) = closed
     assert [ax.get_title() for ax in fig.axes[:3]] == ["full-env", "rewards-only", "changed-reward"]
+
+
+def test_a_sweep_stopped_by_sigterm_stops_its_workers(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = _cfg(tmp_path, sleep_s=120)
+    script = (
+        "import sys; sys.path.insert(0, %r)\n"
+        "from sweep_fakes import *\n"
+        "from test_sweep import REG\n"
+        "from delip_pyro.experiments.sweep import plan_cells, run_sweep\n"
+        "cells = plan_cells(['full-env'], ['oracle'], [10], [0, 1], REG)\n"
+        "run_sweep(%r, cells, REG, %r, workers=2, progress=False)\n"
+    ) % (os.path.dirname(__file__), cfg, str(tmp_path / "sweep"))
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    pids_file = tmp_path / "log" / "pids.txt"
+    deadline = time.time() + 90
+    while len(_lines(pids_file)) < 2 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    pids = [int(p) for p in _lines(pids_file)]
+    assert len(pids) == 2, "the two cells did not start"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) != 0
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    deadline = time.time() + 10
+    while any(alive(p) for p in pids) and time.time() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(p) for p in pids), "a worker outlived its sweep"

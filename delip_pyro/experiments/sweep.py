@@ -13,6 +13,8 @@ import importlib
 import json
 import multiprocessing as mp
 import os
+import signal
+import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -164,9 +166,29 @@ class _Executor:
                     fut.cancel()
                 raise
 
-    def close(self):
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+    def close(self, abort: bool = False):
+        """Shut the pool down when its running calls end or, with ``abort`` (the sweep was
+        interrupted), stop them at once: left running, they would go on writing into the cell
+        folders that a resumed sweep reuses."""
+        if self.pool is None:
+            return
+        if abort:  # ProcessPoolExecutor has no public way to stop its workers before Python 3.14
+            for proc in list((getattr(self.pool, "_processes", None) or {}).values()):
+                proc.terminate()
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _exit_on_sigterm() -> Callable[[], None]:
+    """Make SIGTERM raise SystemExit in the main thread, so that a stopped sweep stops its workers
+    too; returns the function that puts the previous handler back."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def _exit(signum, frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, _exit)
+    return lambda: signal.signal(signal.SIGTERM, previous)
 
 
 # settings that choose which cells run, or how many at once, not what a cell computes: a sweep may
@@ -268,9 +290,10 @@ def run_sweep(
     missing = [d for k, d in all_deps.items() if not (dep_path[k] / DONE_MARKER).exists()]
 
     executor = _Executor(backend, workers, ray_address)
+    restore_sigterm = _exit_on_sigterm()
     dep_errors: dict[str, str] = {}
     failed: list[str] = []
-    ran = 0
+    ran, completed = 0, False
     try:
         if missing:
             shared.mkdir(parents=True, exist_ok=True)
@@ -320,8 +343,10 @@ def run_sweep(
                 bar.set_postfix_str(record["cell_id"])
                 bar.update(1)
             bar.close()
+        completed = True
     finally:
-        executor.close()
+        executor.close(abort=not completed)
+        restore_sigterm()
 
     rows, figure = write_summaries(out)
     return SweepOutcome(out, ran, skipped, failed, rows, figure)
