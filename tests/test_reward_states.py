@@ -109,6 +109,24 @@ def test_rewards_only_at_the_posterior_resumes_exactly(pretrained, tmp_path):
     assert all(torch.equal(a["model_state"][k], b["model_state"][k]) for k in a["model_state"])
 
 
+def test_a_compiled_elbo_fits_at_the_paths_redrawn_since_it_was_traced(pretrained, tmp_path):
+    from pyro.infer import Trace_ELBO
+
+    path, _ = pretrained
+    rewarded = collect_random(30, seed=8, n_steps=40)
+    # one path per episode, so that the guide draws nothing and the two losses can be compared exactly
+    cfg = TrainConfig(mode="rewards-only", batch_size=10, max_epochs=4, reward_redraw_steps=3, reward_paths=1, patience=0, elbo="jit")
+    tr = Trainer(rewarded, tmp_path / "jit.pt", seed=2, config=cfg, pretrained=path, progress=False)
+    tr.run(max_epochs=3)  # traced at the first step; the paths redrawn after each epoch of 3 steps
+    assert tr.paths_step == 9
+    index = torch.arange(10)
+    args = (tr.obs[index], tr.act[index], index, torch.tensor(1.0), torch.tensor(1.0), tr.rew[index])
+    plain = Trace_ELBO().loss(tr._model_fn, tr._guide_fn, *args, n_total=tr.act.shape[0])
+    with tr._step_context():
+        compiled = tr.svi.step(*args, n_total=tr.act.shape[0])  # the loss a training step takes
+    assert compiled == pytest.approx(plain, rel=1e-5)
+
+
 def test_rewards_only_refuses_a_start_that_is_not_a_reward_free_model_of_its_environment(pretrained, tmp_path, capsys):
     from delip_pyro.cli import main
     from delip_pyro.envs import DoorsConfig

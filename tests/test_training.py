@@ -145,11 +145,6 @@ def test_guide_objective_is_validated():
         TrainConfig(guide_objective="dream")
     with pytest.raises(ValueError, match="needs elbo 'trace'"):
         TrainConfig(guide_objective="sleep", elbo="jit")
-    # a compiled loss does not follow Rewards-Only's redrawn paths; without redraws, or at the guide's states, it may run
-    with pytest.raises(ValueError, match="elbo 'jit' cannot fit the reward at redrawn posterior paths"):
-        TrainConfig(mode="rewards-only", elbo="jit")
-    TrainConfig(mode="rewards-only", elbo="jit", reward_redraw_steps=0)
-    TrainConfig(mode="rewards-only", elbo="jit", reward_states="guide")
 
 
 def test_max_steps_stops_at_the_first_epoch_end_past_it(data, tmp_path):

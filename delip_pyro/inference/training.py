@@ -150,11 +150,6 @@ class TrainConfig:
             raise ValueError("model_states 'exact' needs elbo 'trace' and guide_objective 'elbo' (the exact paths train the guide)")
         if self.reward_states not in ("posterior", "guide"):
             raise ValueError(f"reward_states must be 'posterior' or 'guide', got {self.reward_states!r}")
-        if self.elbo == "jit" and self.mode == "rewards-only" and self.reward_states == "posterior" and self.reward_redraw_steps:
-            # docs/findings.md#open-questions: after a redraw the compiled loss
-            # disagreed with Trace_ELBO's on the same batch, even traced anew
-            raise ValueError("elbo 'jit' cannot fit the reward at redrawn posterior paths (reward_redraw_steps > 0): "
-                             "its compiled loss disagrees with Trace_ELBO's after a redraw; use elbo 'trace', or reward_redraw_steps 0")
         if not self.sleep_weight > 0:
             raise ValueError(f"sleep_weight must be > 0, got {self.sleep_weight}")
         for name in ("max_epochs", "batch_size", "n_bins", "checkpoint_every", "num_threads", "eval_episodes", "reward_paths", "iwae_particles"):
@@ -428,6 +423,8 @@ class Trainer:
         if self.path_guide is not None and every and self.step - self.paths_step >= every:
             self._draw_posterior_paths(with_rewards=True)
             self.best_heldout, self.stale_epochs = -math.inf, 0  # new paths, a new held-out score
+            if self.config.elbo == "jit":  # a compiled loss keeps the paths it was traced with
+                self.svi = self._make_svi()
 
     def _reset_progress(self) -> None:
         """The counters and records of a run that has not trained yet."""
