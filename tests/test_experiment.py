@@ -176,5 +176,5 @@ def test_status_names_only_the_shared_builds_that_cells_left_need(tmp_path):
     (tmp_path / "results.jsonl").write_text(json.dumps(
         {"cell_id": "rewards-only/drqn/n10/s0", "variant": "rewards-only", "method": "drqn", "train_episodes": 10,
          "seed": 0, "status": "ok", "wall_seconds": 5.0}) + "\n")
-    status = sweep_status(tmp_path)  # seed 0's pretraining is gone from shared/, but no cell left needs it
+    status = sweep_status(tmp_path)  # seed 0's pretraining was never built here, but no cell left needs it
     assert status["left"] == ["rewards-only/drqn/n10/s1"] and status["shared_missing"] == ["drqn-pretrain-s1"]
