@@ -16,12 +16,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
 from delip_pyro.experiments.methods import REGISTRY, ExperimentConfig
+from delip_pyro.experiments.summary import read_results
 from delip_pyro.experiments.sweep import Cell, plan_cells, run_sweep
 
 
@@ -39,7 +41,11 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=1, help="cells (and pretrainings) run at once")
     p.add_argument("--out", default="runs/rewards_only")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--results", type=Path, help="run nothing: read the cells from this sweep folder's results.jsonl "
+                   "(e.g. results/paper, the paper preset's) and print their lines and the targets")
     args = p.parse_args(argv)
+    if args.results is not None:
+        return _report_from(args.results, args)
     config = ExperimentConfig(
         variants=("rewards-only", "changed-reward"), methods=tuple(args.methods), train_episodes=tuple(sorted(set(args.sizes) | set(args.moved_sizes))),
         seeds=tuple(args.seeds), eval_episodes=args.eval_episodes, simulations=args.simulations, pretrain_episodes=args.pretrain_episodes,
@@ -53,6 +59,26 @@ def main(argv=None) -> int:
     outcome = run_sweep(config, cells, REGISTRY, args.out, resume=args.resume, workers=args.workers, progress=True)
     records = [json.loads(line) for line in (Path(args.out) / "results.jsonl").read_text().splitlines()]
     ok = {r["cell_id"]: r for r in records if r["status"] == "ok"}
+    _report(cells, ok, args)
+    return 1 if outcome.failed else 0
+
+
+def _report_from(folder: Path, args) -> int:
+    """The targets read from a finished sweep's records: the wanted cells of ``--seeds`` and ``--methods``."""
+    path = folder / "results.jsonl"
+    if not path.exists():
+        print(f"{path}: not found; --results takes a sweep's folder", file=sys.stderr)
+        return 2
+    ok = {r["cell_id"]: r for r in read_results(path) if r.get("status") == "ok"}
+    cells = [c for c in plan_cells(("rewards-only", "changed-reward"), tuple(args.methods), sorted(set(args.sizes) | set(args.moved_sizes)),
+                                   tuple(args.seeds), REGISTRY) if _wanted(c, args)]
+    print(f"{len(cells)} cells from {path}", flush=True)
+    _report(cells, ok, args)
+    return 0
+
+
+def _report(cells: list[Cell], ok: dict[str, dict], args) -> None:
+    """One line per cell, then the targets."""
     for c in cells:
         r = ok.get(c.cell_id)
         if r is None:
@@ -61,7 +87,6 @@ def main(argv=None) -> int:
         print(f"{c.cell_id}: return {r['mean_return']:.2f} +- {r['stderr_return']:.2f}, regret {r['mean_regret']:.2f}, "
               f"train {r['train_seconds'] / 60:.2f} min")
     _targets([ok[c.cell_id] for c in cells if c.cell_id in ok], args)
-    return 1 if outcome.failed else 0
 
 
 def _wanted(cell: Cell, args) -> bool:
@@ -81,16 +106,27 @@ def _targets(records: list[dict], args) -> None:
         mean[key] = x.mean()
         fit = max(r["train_seconds"] for r in rs) / 60
         print(f"{key[0]} {key[1]} n={key[2]}: {x.mean():.2f} +- {se:.2f} over {len(x)} seeds {np.round(x, 2).tolist()}; slowest fit {fit:.2f} min")
+    returns = {(r["variant"], r["method"], r["train_episodes"], r["seed"]): r["mean_return"] for r in records}
     for n in args.sizes:
-        d, q = mean.get(("rewards-only", "delip", n)), mean.get(("rewards-only", "drqn", n))
-        if d is not None:
-            lead = "" if q is None else f", {d - q:+.2f} against DRQN (target >= +10: {'met' if d - q >= 10 else 'not met'})"
-            print(f"target rewards-only n={n}: DELIP {d:.2f} (target >= 80: {'met' if d >= 80 else 'not met'}){lead}")
+        d = [returns[k] for k in returns if k[:3] == ("rewards-only", "delip", n)]
+        if d:
+            print(f"target rewards-only n={n}: DELIP {np.mean(d):.2f} over {len(d)} seeds (target >= 80: {'met' if np.mean(d) >= 80 else 'not met'})"
+                  + _paired(returns, ("rewards-only", "drqn", n), ("rewards-only", "delip", n), "against DRQN", lambda x: x.mean() >= 10, "mean >= +10"))
     for n in args.moved_sizes:
-        m, s = mean.get(("changed-reward", "delip", n)), mean.get(("rewards-only", "delip", n))
-        if m is not None and s is not None:
-            print(f"target moved goal n={n}: DELIP {m:.2f} against {s:.2f} with the standard goal (within 10: {'met' if abs(m - s) <= 10 else 'not met'})")
+        print(f"target moved goal n={n}: DELIP"
+              + _paired(returns, ("rewards-only", "delip", n), ("changed-reward", "delip", n), "against the standard goal",
+                        lambda x: abs(x.mean()) <= 10, "mean within 10"))
 
+
+def _paired(returns: dict, base: tuple, other: tuple, what: str, passes, rule: str) -> str:
+    """``other - base`` on the seeds that have both: mean +- standard error over seeds, each seed's, the verdict."""
+    seeds = sorted(k[3] for k in returns if k[:3] == other and (*base, k[3]) in returns)
+    if not seeds:
+        return f" ({what}: no seed has both)"
+    x = np.array([returns[(*other, s)] - returns[(*base, s)] for s in seeds])
+    se = x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else float("nan")
+    per_seed = ", ".join(f"s{s} {v:+.2f}" for s, v in zip(seeds, x))
+    return f", {x.mean():+.2f} +- {se:.2f} {what} over {len(x)} seeds ({per_seed}; target {rule}: {'met' if passes(x) else 'not met'})"
 
 if __name__ == "__main__":
     raise SystemExit(main())

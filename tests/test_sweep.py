@@ -1,8 +1,11 @@
 """The sweep engine and its summary, on stand-in methods and a hand-made results file."""
 
 import csv
+import importlib.util
 import json
 import math
+from pathlib import Path
+from shutil import copytree
 
 import numpy as np
 import pytest
@@ -209,3 +212,44 @@ def test_a_sweep_stopped_by_sigterm_stops_its_workers(tmp_path):
     while any(alive(p) for p in pids) and time.time() < deadline:
         time.sleep(0.2)
     assert not any(alive(p) for p in pids), "a worker outlived its sweep"
+
+
+def _export_script():
+    """scripts/export_sweep.py's main, loaded from its file."""
+    spec = importlib.util.spec_from_file_location("export_sweep", Path(__file__).parents[1] / "scripts" / "export_sweep.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main
+
+
+def test_export_keeps_each_finished_cell_once_and_a_copy_resumes_with_nothing_left(tmp_path):
+    """scripts/export_sweep.py: a sweep run in two parts (seed 0 exported first, then seed 1 beside
+    a failure) ends as one results folder holding every finished cell once; a copy of it resumes
+    with nothing to run."""
+    export = _export_script()
+    cfg = _cfg(tmp_path, fail_at=100)
+    run, results = tmp_path / "run", tmp_path / "results"
+    cells = plan_cells(["full-env"], ["learner", "oracle"], [10, 100], [0, 1], REG)
+    run_sweep(cfg, cells[:3], REG, run, progress=False)  # seed 0: n100 fails
+    assert export([str(run), str(results)]) == 0
+    assert sorted(r["cell_id"] for r in read_results(results / "results.jsonl")) == ["full-env/learner/n10/s0", "full-env/oracle/ref/s0"]
+    (tmp_path / "log" / "fail_at.txt").unlink()
+    run_sweep(cfg, cells, REG, run, resume=True, progress=False)  # n100/s0 again, and seed 1
+    assert export([str(run), str(results)]) == 0
+    records = read_results(results / "results.jsonl")
+    assert sorted(r["cell_id"] for r in records) == sorted(c.cell_id for c in cells)
+    assert all(r["status"] == "ok" for r in records)
+    assert json.loads((results / "sweep.json").read_text())["planned"] == [c.cell_id for c in cells]
+    assert (results / "summary.csv").exists() and (results / "return_regret.png").exists()
+    copy = tmp_path / "copy"
+    copytree(results, copy)
+    (tmp_path / "log" / "runs.txt").unlink()
+    res = run_sweep(cfg, cells, REG, copy, resume=True, progress=False)
+    assert res.ran == 0 and res.skipped == len(cells) and not (tmp_path / "log" / "runs.txt").exists()
+
+
+def test_export_refuses_a_folder_that_is_not_a_sweep(tmp_path, capsys):
+    export = _export_script()
+    (tmp_path / "run").mkdir()
+    assert export([str(tmp_path / "run"), str(tmp_path / "results")]) == 2
+    assert "results.jsonl: not found" in capsys.readouterr().err and not (tmp_path / "results").exists()
