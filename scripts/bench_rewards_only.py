@@ -50,7 +50,7 @@ def main(argv=None) -> int:
         variants=("rewards-only", "changed-reward"), methods=tuple(args.methods), train_episodes=tuple(sorted(set(args.sizes) | set(args.moved_sizes))),
         seeds=tuple(args.seeds), eval_episodes=args.eval_episodes, simulations=args.simulations, pretrain_episodes=args.pretrain_episodes,
         # delip train's own step limits; the budgets are safety nets only
-        delip_max_steps=400, delip_pretrain_max_steps=400, delip_time_budget_s=1800.0, delip_pretrain_time_budget_s=3600.0,
+        delip_max_steps=400, delip_pretrain_max_steps=400, delip_reward_max_steps=800, delip_time_budget_s=1800.0, delip_pretrain_time_budget_s=3600.0,
         delip_reward_states=args.reward_states, drqn_max_epochs=args.drqn_epochs, drqn_pretrain_max_epochs=args.drqn_epochs,
         drqn_time_limit_s=1800.0, workers=args.workers,
     )

@@ -202,8 +202,12 @@ def test_the_defaults_bound_a_run_and_say_so():
     def config(*limits):
         return train_config(build_parser("train").parse_args(["train", "--data", "d.npz", "--seed", "0", "--out", "m.pt", *limits]))
 
-    assert config() == TrainConfig() and config().max_steps == 400 and config().max_epochs == 10000
+    assert config() == TrainConfig() and config().step_limit() == 400 and config().max_epochs == 10000
     assert config().stopping_rule().startswith("training stops at 400 SVI steps, 10,000 epochs")
+    # the Rewards-Only reward fit's own default (docs/findings.md#does-longer-training-change-a-cell)
+    rewards_only = config("--mode", "rewards-only")
+    assert rewards_only.step_limit() == 800 and rewards_only.stopping_rule().startswith("training stops at 800 SVI steps")
+    assert config("--mode", "rewards-only", "--max-steps", "300").step_limit() == 300
     # a limit given replaces the default step limit: --max-epochs 10000 alone is the paper's length
     assert config("--max-epochs", "10000") == TrainConfig(max_steps=0, max_epochs=10000)
     assert config("--time-budget-s", "60") == TrainConfig(max_steps=0, time_budget_s=60.0)

@@ -36,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         if action.dest in LIMITS:
             action.default = None  # given or not: see train_config
     _help(p, "max_epochs", f"(default: {defaults.max_epochs})")
-    _help(p, "max_steps", f"(default: {defaults.max_steps} when no limit is given; 0, none, when --max-epochs or --time-budget-s is)")
+    _help(p, "max_steps", "(default when no limit is given: 400, or 800 with --mode rewards-only; 0, none, when --max-epochs or --time-budget-s is)")
     _help(p, "time_budget_s", "(default: 0, none)")
     _help(p, "lr", "(default: by the start: 3e-4 after --init-method grid-em, 3e-3 after random and for --mode rewards-only)")
     add_dataclass_arguments(p, ModelConfig, prefix="model", title="generative model")
@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
-    """The run's TrainConfig. With no limit given, the defaults (a 400-step limit among them);
+    """The run's TrainConfig. With no limit given, the defaults (a step limit by the mode among them);
     with any, only the given ones and the default epochs (``--max-epochs 10000`` alone is the
     paper's length)."""
     given = {k: getattr(args, k) for k in LIMITS if getattr(args, k) is not None}

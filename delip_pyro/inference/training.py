@@ -53,11 +53,13 @@ class TrainConfig:
 
     mode: Literal["full", "pretrain", "rewards-only"] = "full"
     max_epochs: int = 10000
-    # stop at the first epoch end with at least this many SVI steps; 0: none. The default bounds a run
-    # and ends joint SVI after the grid-EM start while it still refines the model: about 6 epochs of
-    # 8,000 episodes, after which the position's R^2 falls (docs/findings.md#does-joint-svi-keep-the-model).
-    # `delip train` drops it when --max-epochs or --time-budget-s is given
-    max_steps: int = 400
+    # stop at the first epoch end with at least this many SVI steps; 0: none; None: by the mode
+    # (step_limit). 400 ends joint SVI after the grid-EM start while it still refines the model: about 6
+    # epochs of 8,000 episodes, after which the position's R^2 falls (docs/findings.md#does-joint-svi-keep-the-model).
+    # 800 for the Rewards-Only reward fit, which at 400 had not converged and planned 4-11 points worse
+    # (docs/findings.md#does-longer-training-change-a-cell). `delip train` drops it when --max-epochs
+    # or --time-budget-s is given
+    max_steps: int | None = None
     time_budget_s: float = 0.0  # wall-clock budget in seconds (a safety net: it makes results load-dependent); 0: none
     batch_size: int = 100
     n_bins: int = 5  # balanced mini-batches over return bins (the paper's sampler)
@@ -158,7 +160,9 @@ class TrainConfig:
         for name in ("freeze_model_epochs", "clamp_epochs", "transition_clamp_epochs", "annealing_epochs"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 or None (by the start), got {getattr(self, name)}")
-        for name in ("max_steps", "reward_redraw_steps", "divergence_epochs", "freeze_transition_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+        if self.max_steps is not None and self.max_steps < 0:
+            raise ValueError(f"max_steps must be >= 0 or None (by the mode), got {self.max_steps}")
+        for name in ("reward_redraw_steps", "divergence_epochs", "freeze_transition_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.temper_start <= 1:
@@ -173,11 +177,17 @@ class TrainConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def step_limit(self) -> int:
+        """``max_steps`` made concrete: by the mode when None (800 SVI steps for Rewards-Only, 400 otherwise); 0: none."""
+        if self.max_steps is not None:
+            return self.max_steps
+        return 800 if self.mode == "rewards-only" else 400
+
     def stopping_rule(self) -> str:
         """One line saying when training stops (whichever limit comes first) and how to change it."""
         limits = [f"{self.max_epochs:,} epochs"]
-        if self.max_steps:
-            limits.insert(0, f"{self.max_steps:,} SVI steps")
+        if self.step_limit():
+            limits.insert(0, f"{self.step_limit():,} SVI steps")
         if self.time_budget_s:
             limits.append(f"{self.time_budget_s:,.0f} s")
         if self.patience:
@@ -770,8 +780,8 @@ class Trainer:
     def _stop_reason(self) -> str | None:
         """Why training stops after this epoch (the step limit, convergence, the time budget), or None."""
         c = self.config
-        if c.max_steps and self.step >= c.max_steps:
-            return f"max_steps ({c.max_steps}) reached"
+        if c.step_limit() and self.step >= c.step_limit():
+            return f"max_steps ({c.step_limit()}) reached"
         if c.patience and self.stale_epochs >= c.patience:
             return f"converged: held-out ELBO did not improve for {c.patience} epochs"
         if c.time_budget_s and self.elapsed_s >= c.time_budget_s:
@@ -786,8 +796,8 @@ class Trainer:
 
         c = self.config
         self._bar_epochs = max_epochs
-        if c.max_steps:
-            self._bar_epochs = min(max_epochs, self.epoch + max(0, math.ceil((c.max_steps - self.step) / max(1, len(self.sampler)))))
+        if c.step_limit():
+            self._bar_epochs = min(max_epochs, self.epoch + max(0, math.ceil((c.step_limit() - self.step) / max(1, len(self.sampler)))))
         return tqdm(total=self._bar_epochs, initial=self.epoch, unit="epoch", dynamic_ncols=True)
 
     def _update_bar(self, bar, row: dict) -> None:
