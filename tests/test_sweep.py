@@ -143,6 +143,10 @@ def test_moved_goal_pairs_each_method_with_its_standard_goal_by_seed():
     assert rows["delip"]["stderr_difference"] == pytest.approx(d.std(ddof=1) / math.sqrt(2))
     assert rows["delip"]["within_10"] == 1 and rows["delip"]["mean_standard"] == pytest.approx(82.5)
     assert rows["drqn"]["within_10"] == 0 and math.isnan(rows["drqn"]["stderr_difference"])
+    # within 10 either way: a moved goal far above a standard goal that failed is not "within 10" of it
+    (above,) = moved_goal_rows([rec("rewards-only", "delip", 0, 70.0), rec("changed-reward", "delip", 0, 85.0),
+                                rec("rewards-only", "delip", 1, 80.0), rec("changed-reward", "delip", 1, 89.0)])
+    assert above["within_10"] == 1 and above["mean_difference"] == pytest.approx(12.0)
 
 
 @pytest.mark.slow

@@ -188,7 +188,8 @@ MOVED_GOAL_COLUMNS = ("method", "train_episodes", "n_pairs", "mean_standard", "m
 def moved_goal_rows(records: list[dict], standard: str = "rewards-only", moved: str = "changed-reward") -> list[dict]:
     """The moved goal against the standard goal per (method, size), paired by seed (both start from
     the seed's pretraining and learn from rewarded episodes of the same size): the mean of
-    ``moved - standard`` with its standard error over seeds, and the seeds within 10 of the standard."""
+    ``moved - standard`` with its standard error over seeds, and the seeds within 10 of the standard
+    (either way: a moved goal far above its standard goal says the standard cell failed)."""
     rows = []
     for (method, n), pairs in _paired(records, "variant", (standard, moved), "method").items():
         s = np.array([p[standard]["mean_return"] for p in pairs], float)
@@ -196,7 +197,7 @@ def moved_goal_rows(records: list[dict], standard: str = "rewards-only", moved: 
         d = m - s
         rows.append({"method": method, "train_episodes": n, "n_pairs": len(pairs), "mean_standard": float(s.mean()),
                      "mean_moved": float(m.mean()), "mean_difference": float(d.mean()), "stderr_difference": _stderr(d),
-                     "within_10": int((d >= -10).sum())})
+                     "within_10": int((np.abs(d) <= 10).sum())})
     return rows
 
 
