@@ -12,17 +12,30 @@ def needs(cell, config):
 
 
 def build(config, path: Path):
+    log = Path(config["log"])
+    if path.name in config.get("slow_builds", ()):  # a long pretraining
+        time.sleep(config.get("build_sleep_s", 5.0))
+    # a build fails while the log folder holds fail_build.txt naming it
+    fail = log / "fail_build.txt"
+    if fail.exists() and fail.read_text().strip() == path.name:
+        raise RuntimeError(f"build {path.name} broke")
     path.mkdir(parents=True, exist_ok=True)
     (path / "built").write_text("1")
-    log = Path(config["log"])
     with open(log / "builds.txt", "a") as f:
         f.write(path.name + "\n")
+    _event(log, f"built {path.name}")
+
+
+def _event(log: Path, what: str) -> None:
+    with open(log / "events.txt", "a") as f:
+        f.write(what + "\n")
 
 
 def run(cell, config, deps, workdir):
     log = Path(config["log"])
     with open(log / "runs.txt", "a") as f:
         f.write(cell.cell_id + "\n")
+    _event(log, f"ran {cell.cell_id}")
     if config.get("sleep_s"):  # a long cell: its worker's pid for the test to watch
         with open(log / "pids.txt", "a") as f:
             f.write(f"{os.getpid()}\n")

@@ -67,6 +67,33 @@ def test_sweep_runs_records_failures_and_resumes(tmp_path, workers):
     assert rows[("learner", 100)]["n_seeds"] == 2
 
 
+def test_a_cell_whose_pretraining_exists_runs_while_another_seed_pretrains(tmp_path):
+    # seed 0's pretraining is built by a first run; in the second, seed 0's new cell must not wait
+    # for seed 1's long pretraining (5 s) to finish
+    out = tmp_path / "sweep"
+    cfg = _cfg(tmp_path, slow_builds=["pre-s1"], build_sleep_s=5.0)
+    run_sweep(cfg, plan_cells(["full-env"], ["learner"], [10], [0], REG), REG, out, progress=False)
+    res = run_sweep(cfg, plan_cells(["full-env"], ["learner"], [10, 100], [0, 1], REG), REG, out, resume=True, workers=2, progress=False)
+    assert res.ran == 3 and not res.failed
+    events = [e for e in (tmp_path / "log" / "events.txt").read_text().splitlines()]
+    assert events.index("ran full-env/learner/n100/s0") < events.index("built pre-s1") < events.index("ran full-env/learner/n10/s1")
+
+
+def test_a_failed_pretraining_fails_its_cells_only_and_is_rebuilt_on_resume(tmp_path):
+    cfg = _cfg(tmp_path)
+    (tmp_path / "log" / "fail_build.txt").write_text("pre-s1")
+    cells = plan_cells(["full-env"], ["learner", "oracle"], [10, 100], [0, 1], REG)
+    out = tmp_path / "sweep"
+    res = run_sweep(cfg, cells, REG, out, workers=2, progress=False)
+    assert sorted(res.failed) == sorted(["full-env/learner/n10/s1", "full-env/learner/n100/s1"])
+    errors = [r for r in read_results(out / "results.jsonl") if r["status"] == "error"]
+    assert all(r["error"].startswith("dependency pre-s1 failed: RuntimeError: build pre-s1 broke") for r in errors)
+    assert sorted(_lines(tmp_path / "log" / "runs.txt")) == sorted(c.cell_id for c in cells if c.cell_id not in res.failed)
+    (tmp_path / "log" / "fail_build.txt").unlink()
+    res = run_sweep(cfg, cells, REG, out, resume=True, workers=2, progress=False)
+    assert res.ran == 2 and not res.failed and _lines(tmp_path / "log" / "builds.txt").count("pre-s1") == 1
+
+
 def test_summary_means_and_standard_errors_on_hand_made_results(tmp_path):
     recs = [
         {"cell_id": "a0", "variant": "full-env", "method": "delip", "train_episodes": 25, "seed": 0, "mean_return": 10.0, "mean_regret": 80.0, "stderr_return": 2.0, "status": "ok"},

@@ -125,12 +125,21 @@ def _worker_init(threads: int) -> None:
         pass
 
 
+@dataclass(eq=False)
+class _Deferred:
+    """A call queued on the serial executor."""
+
+    fn: Callable
+    args: tuple
+
+
 class _Executor:
     """Run callables serially, on a local process pool, or on Ray, behind one small interface."""
 
     def __init__(self, backend: str, workers: int, ray_address: str | None = None):
         self.backend = backend
         self.pool = None
+        self._queue: list[_Deferred] = []
         if backend == "local" and workers > 1:
             ctx = mp.get_context("spawn")
             self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(1,))
@@ -146,25 +155,28 @@ class _Executor:
         elif backend not in ("local", "ray"):
             raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
 
-    def map_unordered(self, fn, arg_tuples):
-        """Yield ``fn(*args)`` for each args tuple as results arrive."""
+    def submit(self, fn, *args):
+        """Queue ``fn(*args)``; returns a handle for :meth:`next_done`. Without a pool the call runs
+        when :meth:`next_done` reaches it, in the order submitted."""
         if self.backend == "ray":
-            pending = [self._remote.remote(fn, *args) for args in arg_tuples]
-            while pending:
-                done, pending = self._ray.wait(pending, num_returns=1)
-                yield self._ray.get(done[0])
-        elif self.pool is None:
-            for args in arg_tuples:
-                yield fn(*args)
-        else:
-            futures = [self.pool.submit(fn, *args) for args in arg_tuples]
-            try:
-                for fut in cf.as_completed(futures):
-                    yield fut.result()
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                raise
+            return self._remote.remote(fn, *args)
+        if self.pool is None:
+            handle = _Deferred(fn, args)
+            self._queue.append(handle)
+            return handle
+        return self.pool.submit(fn, *args)
+
+    def next_done(self, handles) -> tuple[object, object]:
+        """The first of ``handles`` to finish, and its result."""
+        if self.backend == "ray":
+            done, _ = self._ray.wait(list(handles), num_returns=1)
+            return done[0], self._ray.get(done[0])
+        if self.pool is None:
+            handle = self._queue.pop(0)
+            return handle, handle.fn(*handle.args)
+        done, _ = cf.wait(list(handles), return_when=cf.FIRST_COMPLETED)
+        fut = next(iter(done))
+        return fut, fut.result()
 
     def close(self, abort: bool = False):
         """Shut the pool down when its running calls end or, with ``abort`` (the sweep was
@@ -241,6 +253,76 @@ class SweepOutcome:
     figure: Path | None = None
 
 
+@dataclass
+class _Pace:
+    """What a cell's progress line needs: the cells finished before this run, the sweep's size, the
+    workers, and the wall time of the cells run so far (their mean over the workers is the pace)."""
+
+    skipped: int
+    total: int
+    workers: int
+    cell_seconds: float = 0.0
+    ran: int = 0
+
+    def add(self, record: dict, left: int) -> str:
+        """Count the finished cell ``record``; its progress line, with ``left`` cells still to finish."""
+        self.ran += 1
+        self.cell_seconds += record.get("wall_seconds", 0.0)
+        return cell_line(record, self.skipped + self.ran, self.total, left, self.cell_seconds / self.ran / self.workers)
+
+
+def _run_graph(executor, todo, deps_of, missing, dep_path, config, registry, out, append, pace: _Pace, progress, log) -> int:
+    """Build the ``missing`` dependencies and run the ``todo`` cells on ``executor``; a cell starts as
+    soon as its own dependencies are built, while others still build. Each finished cell's record goes
+    to ``append``; a cell whose dependency failed gets an error record. Returns the cells run."""
+    t0 = time.time()
+    built = {k for deps in deps_of.values() for k in (d.key for d in deps)} - {d.key for d in missing}
+    dep_errors: dict[str, str] = {}
+    tasks = {executor.submit(_build_dependency, d, config, str(dep_path[d.key])): None for d in missing}
+    waiting = list(todo)
+    bar = tqdm(total=len(missing) + len(todo), desc="sweep", disable=not progress)
+
+    def release():
+        nonlocal waiting
+        still = []
+        for c in waiting:
+            keys = [d.key for d in deps_of[c.cell_id]]
+            bad = [k for k in keys if k in dep_errors]
+            if bad:
+                append({"cell_id": c.cell_id, **asdict(c), "status": "error",
+                        "error": f"dependency {bad[0]} failed: {dep_errors[bad[0]].splitlines()[0]}"})
+                bar.update(1)
+            elif all(k in built for k in keys):
+                deps = {k: str(dep_path[k]) for k in keys}
+                tasks[executor.submit(_execute_cell, c, registry[c.method], config, deps, str(out / "cells" / c.cell_id.replace("/", "_")))] = c
+            else:
+                still.append(c)
+        waiting = still
+
+    release()
+    while tasks:
+        handle, result = executor.next_done(tasks)
+        cell = tasks.pop(handle)
+        if cell is None:  # a dependency
+            key, err = result
+            if err:
+                dep_errors[key] = err
+            else:
+                built.add(key)
+            if log:
+                log(f"shared {key}: {'FAILED' if err else 'built'} after {time.time() - t0:.0f} s")
+            release()
+        else:
+            append(result)
+            line = pace.add(result, len(waiting) + sum(c is not None for c in tasks.values()))
+            if log:
+                log(line)
+            bar.set_postfix_str(result["cell_id"])
+        bar.update(1)
+    bar.close()
+    return pace.ran
+
+
 def run_sweep(
     config,
     cells: list[Cell],
@@ -291,58 +373,22 @@ def run_sweep(
 
     executor = _Executor(backend, workers, ray_address)
     restore_sigterm = _exit_on_sigterm()
-    dep_errors: dict[str, str] = {}
     failed: list[str] = []
-    ran, completed = 0, False
+    completed = False
+    if missing:
+        shared.mkdir(parents=True, exist_ok=True)
     try:
-        if missing:
-            shared.mkdir(parents=True, exist_ok=True)
-            bar = tqdm(total=len(missing), desc="shared pretraining", disable=not progress)
-            t_deps = time.time()
-            for key, err in executor.map_unordered(
-                _build_dependency, [(d, config, str(dep_path[d.key])) for d in missing]
-            ):
-                if err:
-                    dep_errors[key] = err
-                bar.update(1)
-                if log:
-                    log(f"shared {key}: {'FAILED' if err else 'built'} after {time.time() - t_deps:.0f} s")
-            bar.close()
-        runnable, records_now = [], []
-        for c in todo:
-            bad = [d.key for d in deps_of[c.cell_id] if d.key in dep_errors]
-            if bad:
-                records_now.append(
-                    {"cell_id": c.cell_id, **asdict(c), "status": "error", "error": f"dependency {bad[0]} failed: {dep_errors[bad[0]].splitlines()[0]}"}
-                )
-            else:
-                runnable.append(c)
         with open(results_path, "a") as f:
 
             def append(record):
                 f.write(json.dumps(record, default=str) + "\n")
                 f.flush()
                 os.fsync(f.fileno())
-
-            for record in records_now:
-                append(record)
-                failed.append(record["cell_id"])
-            args = [
-                (c, registry[c.method], config, {d.key: str(dep_path[d.key]) for d in deps_of[c.cell_id]}, str(out / "cells" / c.cell_id.replace("/", "_")))
-                for c in runnable
-            ]
-            bar = tqdm(total=len(args), desc="cells", disable=not progress)
-            t_cells = time.time()
-            for record in executor.map_unordered(_execute_cell, args):
-                append(record)
-                ran += 1
                 if record["status"] != "ok":
                     failed.append(record["cell_id"])
-                if log:
-                    log(cell_line(record, skipped + ran, len(cells), len(args) - ran, (time.time() - t_cells) / ran))
-                bar.set_postfix_str(record["cell_id"])
-                bar.update(1)
-            bar.close()
+
+            ran = _run_graph(executor, todo, deps_of, missing, dep_path, config, registry, out, append,
+                             _Pace(skipped, len(cells), max(1, workers)), progress, log)
         completed = True
     finally:
         executor.close(abort=not completed)
