@@ -18,6 +18,8 @@ import warnings
 from pathlib import Path
 
 import torch
+from pyro.infer import SVI, Trace_ELBO
+from pyro.optim import ClippedAdam
 
 from delip_pyro.data import collect_random
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model
@@ -44,7 +46,43 @@ VARIANTS = {
     "floor-4": {"clamp_epochs": 100000, "model": {"clamp_mode": "floor", "clamp_log_var": -4.0}},
     "guide_lr3e-3": {"lr": 3e-4, "guide_lr": 3e-3},
     "guide_lr1e-3": {"lr": 3e-4, "guide_lr": 1e-3},
+    # the model's step size decays by this factor per SVI step while the guide's stays: does a guide
+    # that can catch up with a slowing model close the gap?
+    "model_lrd0.995": {"model_lr_decay": 0.995},
+    "model_lrd0.99": {"model_lr_decay": 0.99},
+    # the ELBO (model and guide) plus this weight times the guide's -log q of one path per episode
+    # from the model's exact posterior (forward KL on real data, as the guide's start), every step
+    "elbo+exact1": {"exact_guide_weight": 1.0},
+    "elbo+exact0.1": {"exact_guide_weight": 0.1},
 }
+
+
+class _ExactGuideTermTrainer(Trainer):
+    """delip train's Trainer whose guide also learns, at every step, the model's exact posterior paths."""
+
+    exact_guide_weight = 1.0
+
+    def _make_svi(self):
+        elbo, w = Trace_ELBO(), self.exact_guide_weight
+
+        def loss_and_grads(model, guide, obs, act, index, annealing, temper, rew=None, *, n_total):
+            loss = elbo.differentiable_loss(model, guide, obs, act, index, annealing, temper, rew, n_total=n_total)
+            paths = self._exact_paths(obs, act, rew)
+            (loss + w * self._guide_path_loss(paths, obs, act, rew, n_total)).backward()
+            return loss.detach()
+
+        return SVI(self._model_fn, self._guide_fn, self.optim, loss=elbo.differentiable_loss, loss_and_grads=loss_and_grads)
+
+
+class _ModelDecayTrainer(Trainer):
+    """delip train's Trainer with the model's parameters (not the guide's) on a decaying step size."""
+
+    model_lr_decay = 1.0
+
+    def _make_optim(self):
+        c = self.config
+        args = {"lr": self.schedule.lr, "betas": (c.beta1, c.beta2), "weight_decay": c.weight_decay, "clip_norm": c.clip_norm}
+        return ClippedAdam(lambda name: dict(args, lrd=1.0 if name.startswith("delip_guide") else self.model_lr_decay))
 
 
 def judge(ck: Path, held, seed: int) -> dict:
@@ -85,8 +123,13 @@ def main(argv=None) -> int:
             saved = torch.load(ck, weights_only=False)
             saved["model_config"].update(train.pop("model"))
             torch.save(saved, ck)
+        trainer = Trainer
+        if "model_lr_decay" in train:
+            trainer = type("T", (_ModelDecayTrainer,), {"model_lr_decay": train.pop("model_lr_decay")})
+        if "exact_guide_weight" in train:
+            trainer = type("T", (_ExactGuideTermTrainer,), {"exact_guide_weight": train.pop("exact_guide_weight")})
         for epoch in range(1, args.epochs + 1):
-            tr = Trainer(data, ck, args.seed, config=TrainConfig(max_steps=0, max_epochs=epoch, checkpoint_every=1, **train), progress=False, resume=True)
+            tr = trainer(data, ck, args.seed, config=TrainConfig(max_steps=0, max_epochs=epoch, checkpoint_every=1, **train), progress=False, resume=True)
             tr.run()
             print(json.dumps({"seed": args.seed, "variant": v, "epoch": epoch, "step": tr.step, **judge(ck, held, args.seed)}), flush=True)
     return 0
