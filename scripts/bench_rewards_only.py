@@ -14,7 +14,6 @@ docs/findings.md#where-rewards-only-learns-the-reward.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections import defaultdict
@@ -54,13 +53,22 @@ def main(argv=None) -> int:
         delip_reward_states=args.reward_states, drqn_max_epochs=args.drqn_epochs, drqn_pretrain_max_epochs=args.drqn_epochs,
         drqn_time_limit_s=1800.0, workers=args.workers,
     )
-    cells = [c for c in plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY) if _wanted(c, args)]
+    cells = _cells(args)
     print(f"{len(cells)} cells -> {args.out}", flush=True)
     outcome = run_sweep(config, cells, REGISTRY, args.out, resume=args.resume, workers=args.workers, progress=True)
-    records = [json.loads(line) for line in (Path(args.out) / "results.jsonl").read_text().splitlines()]
-    ok = {r["cell_id"]: r for r in records if r["status"] == "ok"}
-    _report(cells, ok, args)
+    _report(cells, _finished(Path(args.out) / "results.jsonl"), args)
     return 1 if outcome.failed else 0
+
+
+def _cells(args) -> list[Cell]:
+    """The cells of the targets for ``--methods`` and ``--seeds``."""
+    sizes = tuple(sorted(set(args.sizes) | set(args.moved_sizes)))
+    return [c for c in plan_cells(("rewards-only", "changed-reward"), tuple(args.methods), sizes, tuple(args.seeds), REGISTRY) if _wanted(c, args)]
+
+
+def _finished(path: Path) -> dict[str, dict]:
+    """The latest finished record of each cell in the ``results.jsonl`` at ``path``."""
+    return {r["cell_id"]: r for r in read_results(path) if r.get("status") == "ok"}
 
 
 def _report_from(folder: Path, args) -> int:
@@ -69,11 +77,9 @@ def _report_from(folder: Path, args) -> int:
     if not path.exists():
         print(f"{path}: not found; --results takes a sweep's folder", file=sys.stderr)
         return 2
-    ok = {r["cell_id"]: r for r in read_results(path) if r.get("status") == "ok"}
-    cells = [c for c in plan_cells(("rewards-only", "changed-reward"), tuple(args.methods), sorted(set(args.sizes) | set(args.moved_sizes)),
-                                   tuple(args.seeds), REGISTRY) if _wanted(c, args)]
+    cells = _cells(args)
     print(f"{len(cells)} cells from {path}", flush=True)
-    _report(cells, ok, args)
+    _report(cells, _finished(path), args)
     return 0
 
 
