@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from delip_pyro.experiments.methods import REGISTRY, ExperimentConfig
-from delip_pyro.experiments.summary import read_results
+from delip_pyro.experiments.summary import finished, read_results
 from delip_pyro.experiments.sweep import Cell, plan_cells, run_sweep
 
 
@@ -68,7 +68,7 @@ def _cells(args) -> list[Cell]:
 
 def _finished(path: Path) -> dict[str, dict]:
     """The latest finished record of each cell in the ``results.jsonl`` at ``path``."""
-    return {r["cell_id"]: r for r in read_results(path) if r.get("status") == "ok"}
+    return finished(read_results(path))
 
 
 def _report_from(folder: Path, args) -> int:

@@ -17,7 +17,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from delip_pyro.experiments.summary import read_results
+from delip_pyro.experiments.summary import finished, read_results
 from delip_pyro.experiments.sweep import write_summaries
 from delip_pyro.io import atomic_path
 
@@ -25,12 +25,7 @@ from delip_pyro.io import atomic_path
 def finished_records(*folders: Path) -> list[dict]:
     """The latest ``status == "ok"`` record of each cell over the folders' ``results.jsonl``, in the
     order the cells first appear."""
-    latest: dict[str, dict] = {}
-    for folder in folders:
-        for r in read_results(folder / "results.jsonl"):
-            if r.get("status") == "ok":
-                latest[r["cell_id"]] = r
-    return list(latest.values())
+    return list(finished([r for folder in folders for r in read_results(folder / "results.jsonl")]).values())
 
 
 def main(argv=None) -> int:

@@ -10,7 +10,7 @@ from shutil import copytree
 import numpy as np
 import pytest
 
-from delip_pyro.experiments.summary import comparison_rows, moved_goal_rows, plot_summary, quality_rows, read_results, summarise, write_summary_csv
+from delip_pyro.experiments.summary import comparison_rows, finished, moved_goal_rows, plot_summary, quality_rows, read_results, summarise, write_summary_csv
 from delip_pyro.experiments.sweep import MethodSpec, plan_cells, run_sweep
 
 REG = {
@@ -126,6 +126,14 @@ def test_summary_means_and_standard_errors_on_hand_made_results(tmp_path):
             "returns": [1.0, 2.0, 3.0], "regrets": [88.0, 88.0, 88.0], "status": "ok"}]
     ceiling = next(r for r in summarise(one) if r["method"] == "full-info")
     assert ceiling["stderr_basis"] == "episodes" and ceiling["stderr_return"] == pytest.approx(1 / math.sqrt(3))
+
+
+def test_finished_keeps_the_latest_ok_record_of_each_cell_in_first_seen_order():
+    recs = [{"cell_id": "b", "status": "ok", "v": 1}, {"cell_id": "a", "status": "error"}, {"cell_id": "a", "status": "ok", "v": 2},
+            {"cell_id": "b", "status": "ok", "v": 3}, {"cell_id": "b", "status": "error"}, {"cell_id": "c", "v": 4}]
+    got = finished(recs)
+    assert list(got) == ["b", "a", "c"]
+    assert [r["v"] for r in got.values()] == [3, 2, 4]  # a later failure does not hide a finished cell; no status is ok
 
 
 def test_comparison_pairs_delip_and_drqn_by_seed_and_reads_each_model():

@@ -57,16 +57,23 @@ def _stderr(values: np.ndarray) -> float:
     return float(values.std(ddof=1) / math.sqrt(values.size)) if values.size > 1 else float("nan")
 
 
+def finished(records: list[dict]) -> dict[str, dict]:
+    """The latest finished (``status == "ok"``; records without a status count as finished) record of
+    each cell, keyed by ``cell_id``, in the order the cells first appear."""
+    latest: dict[str, dict] = {}
+    for r in records:
+        if r.get("status", "ok") == "ok":
+            latest[r.get("cell_id", str(len(latest)))] = r
+    return latest
+
+
 def summarise(records: list[dict]) -> list[dict]:
     """Mean and standard error over seeds per (variant, method, train_episodes).
 
     With a single seed the standard error falls back to the one over evaluation episodes
     (``stderr_basis`` says which). Failed cells are left out. The latest record of a cell wins.
     """
-    latest: dict[str, dict] = {}
-    for r in records:
-        if r.get("status", "ok") == "ok":
-            latest[r.get("cell_id", str(len(latest)))] = r
+    latest = finished(records)
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for r in latest.values():
         groups[(r["variant"], r["method"], r.get("train_episodes"))].append(r)
@@ -153,7 +160,7 @@ COMPARISON_COLUMNS = ("variant", "train_episodes", "n_pairs", "mean_delip", "mea
 def _paired(records: list[dict], side: str, sides: tuple[str, str], group: str) -> dict[tuple, list[dict]]:
     """Finished cells paired by seed: for each ``(r[group], train_episodes)``, one ``{r[side]: record}``
     per seed that has a cell of both ``sides`` (e.g. side "method", sides ("delip", "drqn"))."""
-    latest = {r["cell_id"]: r for r in records if r.get("status", "ok") == "ok"}
+    latest = finished(records)
     by = defaultdict(dict)
     for r in latest.values():
         if r[side] in sides and r.get("train_episodes") is not None:
@@ -230,9 +237,8 @@ QUALITY_COLUMNS = QUALITY_CELL + ("model_ok",) + QUALITY_DIAGNOSTIC
 
 def quality_rows(records: list[dict]) -> list[dict]:
     """One row per finished cell whose model was diagnosed (DELIP): its return beside its model's quality."""
-    latest = {r["cell_id"]: r for r in records if r.get("status", "ok") == "ok" and r.get("model_quality")}
     rows = []
-    for r in latest.values():
+    for r in (r for r in finished(records).values() if r.get("model_quality")):
         q = r["model_quality"]
         rows.append({**{k: r.get(k) for k in QUALITY_CELL}, "model_ok": model_ok(q), **{k: q.get(k) for k in QUALITY_DIAGNOSTIC}})
     rows.sort(key=lambda r: (r["variant"], r["train_episodes"], r["seed"]))
