@@ -8,6 +8,8 @@ return, and whether what helps is more SVI steps or more redraws (the redraws co
 
     python research/probe_reward_budget.py --pretrained runs/paper/shared/delip-pretrain-s0 \\
         --episodes 400 --steps 800 --redraw-steps 100 --out runs/probe_budget
+
+``--fit-seed`` restarts the reward fit alone on the same cell (the same data and evaluation episodes).
 """
 
 from __future__ import annotations
@@ -21,6 +23,17 @@ from delip_pyro import __version__
 from delip_pyro.experiments import methods
 from delip_pyro.experiments.methods import preset
 from delip_pyro.experiments.sweep import Cell
+from delip_pyro.inference import training
+
+
+def _with_fit_seed(trainer_cls, fit_seed: int):
+    """``trainer_cls`` with its seed argument replaced by ``fit_seed`` (the data are drawn before it is called)."""
+
+    class FitSeeded(trainer_cls):
+        def __init__(self, data, out, seed, *a, **kw):
+            super().__init__(data, out, fit_seed, *a, **kw)
+
+    return FitSeeded
 
 
 def main() -> None:
@@ -31,6 +44,9 @@ def main() -> None:
     p.add_argument("--variant", default="rewards-only", choices=("rewards-only", "changed-reward"))
     p.add_argument("--steps", type=int, default=800, help="SVI steps of the reward fit")
     p.add_argument("--redraw-steps", type=int, default=50, help="SVI steps between redraws of the posterior paths")
+    p.add_argument("--fit-seed", type=int, default=None,
+                   help="seed of the reward fit alone (reward net's start, batches, path draws); default: the cell's seed. "
+                        "The data and evaluation episodes stay the cell's, so restarts of one cell can be compared")
     p.add_argument("--out", required=True, help="a folder for the cell's checkpoint and record")
     args = p.parse_args()
     pre = Path(args.pretrained)
@@ -42,10 +58,14 @@ def main() -> None:
     config = preset("paper", delip_reward_max_steps=args.steps)
     base = methods._delip_train_config
     methods._delip_train_config = lambda c, mode: replace(base(c, mode), reward_redraw_steps=args.redraw_steps)
+    if args.fit_seed is not None:
+        training.Trainer = _with_fit_seed(training.Trainer, args.fit_seed)
     cell = Cell(args.variant, "delip", args.episodes, args.seed)
     record = methods.run_delip(cell, config, {"pretrain": pre}, out / "cell")
-    record.update(cell_id=cell.cell_id, steps=args.steps, redraw_steps=args.redraw_steps, version=__version__)
-    path = out / f"{args.variant}_n{args.episodes}_s{args.seed}_steps{args.steps}_redraw{args.redraw_steps}.json"
+    record.update(cell_id=cell.cell_id, steps=args.steps, redraw_steps=args.redraw_steps, fit_seed=args.fit_seed,
+                  version=__version__)
+    tag = "" if args.fit_seed is None else f"_fit{args.fit_seed}"
+    path = out / f"{args.variant}_n{args.episodes}_s{args.seed}_steps{args.steps}_redraw{args.redraw_steps}{tag}.json"
     path.write_text(json.dumps(record, default=str))
     print(f"{cell.cell_id} steps {args.steps} redraw {args.redraw_steps}: return {record['mean_return']:.2f} "
           f"+- {record['stderr_return']:.2f}, fit {record['train_seconds']:.0f} s -> {path}")
