@@ -44,6 +44,7 @@ def main() -> None:
     p.add_argument("--variant", default="rewards-only", choices=("rewards-only", "changed-reward"))
     p.add_argument("--steps", type=int, default=800, help="SVI steps of the reward fit")
     p.add_argument("--redraw-steps", type=int, default=50, help="SVI steps between redraws of the posterior paths")
+    p.add_argument("--redraw-after", type=int, default=0, help="SVI steps at the reward-free paths before the first redraw")
     p.add_argument("--fit-seed", type=int, default=None,
                    help="seed of the reward fit alone (reward net's start, batches, path draws); default: the cell's seed. "
                         "The data and evaluation episodes stay the cell's, so restarts of one cell can be compared")
@@ -57,14 +58,15 @@ def main() -> None:
 
     config = preset("paper", delip_reward_max_steps=args.steps)
     base = methods._delip_train_config
-    methods._delip_train_config = lambda c, mode: replace(base(c, mode), reward_redraw_steps=args.redraw_steps)
+    methods._delip_train_config = lambda c, mode: replace(base(c, mode), reward_redraw_steps=args.redraw_steps,
+                                                                    reward_redraw_after=args.redraw_after)
     if args.fit_seed is not None:
         training.Trainer = _with_fit_seed(training.Trainer, args.fit_seed)
     cell = Cell(args.variant, "delip", args.episodes, args.seed)
     record = methods.run_delip(cell, config, {"pretrain": pre}, out / "cell")
-    record.update(cell_id=cell.cell_id, steps=args.steps, redraw_steps=args.redraw_steps, fit_seed=args.fit_seed,
+    record.update(cell_id=cell.cell_id, steps=args.steps, redraw_steps=args.redraw_steps, redraw_after=args.redraw_after, fit_seed=args.fit_seed,
                   version=__version__)
-    tag = "" if args.fit_seed is None else f"_fit{args.fit_seed}"
+    tag = ("" if args.fit_seed is None else f"_fit{args.fit_seed}") + (f"_after{args.redraw_after}" if args.redraw_after else "")
     path = out / f"{args.variant}_n{args.episodes}_s{args.seed}_steps{args.steps}_redraw{args.redraw_steps}{tag}.json"
     path.write_text(json.dumps(record, default=str))
     print(f"{cell.cell_id} steps {args.steps} redraw {args.redraw_steps}: return {record['mean_return']:.2f} "

@@ -108,6 +108,12 @@ def test_presets_and_bad_settings():
     assert _delip_train_config(preset("quick"), "rewards-only").max_steps == preset("quick").delip_max_steps
     with pytest.raises(ValueError, match="delip_reward_max_steps must be >= 0"):
         ExperimentConfig(delip_reward_max_steps=-1)
+    with pytest.raises(ValueError, match="delip_reward_redraw_after must be >= 0"):
+        ExperimentConfig(delip_reward_redraw_after=-1)
+    # the sweep's reward fit is delip train's unless told otherwise
+    from delip_pyro.inference.training import TrainConfig
+
+    assert _delip_train_config(preset("paper"), "rewards-only").reward_redraw_after == TrainConfig().reward_redraw_after == 400
     with pytest.raises(ValueError, match="unknown methods"):
         ExperimentConfig(methods=("delip", "ppo"))
     with pytest.raises(ValueError, match="unknown variants"):

@@ -80,9 +80,10 @@ def test_rewards_only_at_the_posterior_finds_the_goal_where_the_guide_does_not(p
     held = collect_random(100, seed=99, n_steps=100)
     found = {}
     for states in ("posterior", "guide"):
-        # the default fit's 400 steps (8 redraws of the paths): at 200 the goal's reward could still leak to a
-        # look-alike door (goal peak 0.78, goal test failed; docs/findings.md#does-longer-training-change-a-cell)
-        cfg = TrainConfig(mode="rewards-only", reward_states=states, max_steps=400, batch_size=50, lr=1e-2, patience=0)
+        # 400 steps, the last 200 with a redraw of the paths every 50: at 200 steps the goal's reward could
+        # still leak to a look-alike door (goal peak 0.78, goal test failed; docs/findings.md#does-longer-training-change-a-cell)
+        cfg = TrainConfig(mode="rewards-only", reward_states=states, max_steps=400, reward_redraw_after=200, batch_size=50,
+                          lr=1e-2, patience=0)
         Trainer(rewarded, tmp_path / f"{states}.pt", seed=1, config=cfg, pretrained=path, progress=False).run()
         model, guide, ck = load_model_and_guide(tmp_path / f"{states}.pt")
         assert ck["train_config"]["reward_states"] == states
@@ -99,7 +100,7 @@ def test_rewards_only_at_the_posterior_resumes_exactly(pretrained, tmp_path):
     # the paths in use (redrawn given the rewards every 3 steps here) travel in the checkpoint
     path, _ = pretrained
     rewarded = collect_random(30, seed=8, n_steps=40)
-    cfg = TrainConfig(mode="rewards-only", batch_size=10, max_epochs=2, reward_redraw_steps=3, patience=0, checkpoint_every=1)
+    cfg = TrainConfig(mode="rewards-only", batch_size=10, max_epochs=2, reward_redraw_steps=3, reward_redraw_after=0, patience=0, checkpoint_every=1)
     Trainer(rewarded, tmp_path / "a.pt", seed=2, config=cfg, pretrained=path, progress=False).run()
     Trainer(rewarded, tmp_path / "b.pt", seed=2, config=cfg, pretrained=path, progress=False).run(max_epochs=1)
     Trainer(rewarded, tmp_path / "b.pt", seed=2, config=cfg, progress=False, resume=True).run()
@@ -109,13 +110,27 @@ def test_rewards_only_at_the_posterior_resumes_exactly(pretrained, tmp_path):
     assert all(torch.equal(a["model_state"][k], b["model_state"][k]) for k in a["model_state"])
 
 
+def test_the_first_redraw_waits_for_reward_redraw_after_steps(pretrained, tmp_path):
+    path, _ = pretrained
+    rewarded = collect_random(30, seed=8, n_steps=40)
+    cfg = TrainConfig(mode="rewards-only", batch_size=10, max_epochs=4, reward_redraw_steps=3, reward_redraw_after=7, patience=0)
+    tr = Trainer(rewarded, tmp_path / "m.pt", seed=2, config=cfg, pretrained=path, progress=False)
+    first = tr.path_guide.paths.clone()
+    tr.run(max_epochs=2)  # 6 steps: still the reward-free paths
+    assert tr.paths_step == 0 and torch.equal(tr.path_guide.paths, first)
+    tr.run(max_epochs=3)  # 9 steps: past 7, and 3 since the last draw
+    assert tr.paths_step == 9 and not torch.equal(tr.path_guide.paths, first)
+    with pytest.raises(ValueError, match="reward_redraw_after must be >= 0"):
+        TrainConfig(reward_redraw_after=-1)
+
+
 def test_a_compiled_elbo_fits_at_the_paths_redrawn_since_it_was_traced(pretrained, tmp_path):
     from pyro.infer import Trace_ELBO
 
     path, _ = pretrained
     rewarded = collect_random(30, seed=8, n_steps=40)
     # one path per episode, so that the guide draws nothing and the two losses can be compared exactly
-    cfg = TrainConfig(mode="rewards-only", batch_size=10, max_epochs=4, reward_redraw_steps=3, reward_paths=1, patience=0, elbo="jit")
+    cfg = TrainConfig(mode="rewards-only", batch_size=10, max_epochs=4, reward_redraw_steps=3, reward_redraw_after=0, reward_paths=1, patience=0, elbo="jit")
     tr = Trainer(rewarded, tmp_path / "jit.pt", seed=2, config=cfg, pretrained=path, progress=False)
     tr.run(max_epochs=3)  # traced at the first step; the paths redrawn after each epoch of 3 steps
     assert tr.paths_step == 9

@@ -52,6 +52,9 @@ class ExperimentConfig:
     delip_init: str = "grid-em"  # the model's start (InitConfig.method): "grid-em" or "random"
     # Rewards-Only and the moved goal: the states the reward is learned at (TrainConfig.reward_states)
     delip_reward_states: str = "posterior"
+    # the reward fit's SVI steps at the reward-free paths before its first redraw (TrainConfig.reward_redraw_after,
+    # whose default this is; docs/findings.md#the-moved-goal-and-the-reward-fits-em)
+    delip_reward_redraw_after: int = 400
     drqn_max_epochs: int = 10000  # DRQN epochs are mini-batch updates (see DRQNConfig)
     drqn_pretrain_max_epochs: int = 10000
     drqn_time_limit_s: float = 900.0
@@ -78,6 +81,8 @@ class ExperimentConfig:
         for name in ("eval_episodes", "pretrain_episodes", "simulations", "rollout_depth", "particles", "workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.delip_reward_redraw_after < 0:
+            raise ValueError(f"delip_reward_redraw_after must be >= 0, got {self.delip_reward_redraw_after}")
         for name in ("delip_max_steps", "delip_pretrain_max_steps", "delip_reward_max_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0: no step limit, or for the reward fit: delip_max_steps), got {getattr(self, name)}")
@@ -213,6 +218,7 @@ def _delip_train_config(config: ExperimentConfig, mode: str):
     pre = mode == "pretrain"
     steps = {"pretrain": config.delip_pretrain_max_steps, "rewards-only": config.delip_reward_max_steps or config.delip_max_steps}
     return TrainConfig(mode=mode, max_epochs=config.delip_max_epochs, reward_states=config.delip_reward_states,
+                       reward_redraw_after=config.delip_reward_redraw_after,
                        max_steps=steps.get(mode, config.delip_max_steps),
                        time_budget_s=config.delip_pretrain_time_budget_s if pre else config.delip_time_budget_s)
 

@@ -133,6 +133,11 @@ class TrainConfig:
     # given the rewards too, under the reward net learned so far (Monte Carlo EM); 0: the reward-free
     # posterior's paths throughout
     reward_redraw_steps: int = 50
+    # the first redraw waits until this many SVI steps have fitted the reward at the reward-free paths
+    # (half the default 800; a shorter fit never redraws): EM then starts from a reward fitted to every
+    # mode of a reward-free posterior that cannot tell two doors apart, not from a barely trained one
+    # that may lock onto the wrong one (docs/findings.md#the-moved-goal-and-the-reward-fits-em)
+    reward_redraw_after: int = 400
     num_threads: int = 1
     device: str = "cpu"
     pyro_validation: bool = False
@@ -162,7 +167,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0 or None (by the start), got {getattr(self, name)}")
         if self.max_steps is not None and self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0 or None (by the mode), got {self.max_steps}")
-        for name in ("reward_redraw_steps", "divergence_epochs", "freeze_transition_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+        for name in ("reward_redraw_steps", "reward_redraw_after", "divergence_epochs", "freeze_transition_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.temper_start <= 1:
@@ -428,9 +433,10 @@ class Trainer:
         self.heldout_paths = posterior_paths(self.model, obs, act, n, seed=seed + 1, rew=rew if with_rewards else None)
 
     def _maybe_redraw_paths(self) -> None:
-        """Monte Carlo EM: new paths given the rewards once ``reward_redraw_steps`` steps have passed."""
-        every = self.config.reward_redraw_steps
-        if self.path_guide is not None and every and self.step - self.paths_step >= every:
+        """Monte Carlo EM: new paths given the rewards once ``reward_redraw_steps`` steps have passed
+        since the last draw, and ``reward_redraw_after`` since the start."""
+        every, after = self.config.reward_redraw_steps, self.config.reward_redraw_after
+        if self.path_guide is not None and every and self.step - self.paths_step >= every and self.step >= after:
             self._draw_posterior_paths(with_rewards=True)
             self.best_heldout, self.stale_epochs = -math.inf, 0  # new paths, a new held-out score
             if self.config.elbo == "jit":  # a compiled loss keeps the paths it was traced with
