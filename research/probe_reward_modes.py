@@ -1,7 +1,7 @@
 """Where does a pretrained model's reward-free posterior put the rewarded steps, and where did a fit put the reward?
 
 For one paper-preset cell (its rewarded episodes, drawn as the sweep draws them), the pretrained
-model's reward-free posterior paths (16 per episode, exact on the grid) are binned along the latent.
+model's reward-free posterior paths (``PATHS`` per episode, exact on the grid) are binned along the latent.
 Per bin it prints the states of the rewarded "open" steps, of the unrewarded ones, and the "open"
 reward of each fitted checkpoint given. Regions of the latent that hold rewarded opens are listed
 with their share: a posterior that cannot tell two doors apart puts the goal's opens in two regions,
@@ -26,6 +26,8 @@ from delip_pyro.experiments.methods import preset
 from delip_pyro.experiments.sweep import Cell
 from delip_pyro.inference.loading import load_model_and_guide
 from delip_pyro.inference.reward_states import posterior_paths
+
+PATHS = 16  # posterior paths per episode, as the reward fit draws them (TrainConfig.reward_paths)
 
 
 def open_reward(ckpt: Path, centres: np.ndarray) -> np.ndarray:
@@ -65,14 +67,14 @@ def main() -> None:
     data = methods.training_data(Cell(args.variant, "delip", args.episodes, args.seed), preset("paper"))
     model, _, _ = load_model_and_guide(pre_path)
     obs, act, rew = (torch.tensor(a) for a in (data.observations, data.actions, data.rewards))
-    paths = posterior_paths(model, obs, act, 16, seed=args.seed)[..., 0].permute(0, 2, 1)  # [N, T, M]
+    paths = posterior_paths(model, obs, act, PATHS, seed=args.seed)[..., 0].permute(0, 2, 1)  # [N, T, M]
     is_open = act == OPEN
     rewarded, unrewarded = paths[is_open & (rew > 0.5)].reshape(-1), paths[is_open & (rew <= 0.5)].reshape(-1)
     edges = np.linspace(float(paths.min()), float(paths.max()), args.bins + 1)
     centres = (edges[:-1] + edges[1:]) / 2
     n_r, _ = np.histogram(rewarded.numpy(), edges)
     n_u, _ = np.histogram(unrewarded.numpy(), edges)
-    x = np.repeat(data.positions[:, :, None], 16, axis=2).reshape(-1)
+    x = np.repeat(data.positions[:, :, None], PATHS, axis=2).reshape(-1)
     bin_of = np.clip(np.digitize(paths.reshape(-1).numpy(), edges) - 1, 0, args.bins - 1)
     fitted = [open_reward(Path(f), centres) for f in args.fitted]
     print(f"{args.variant}/n{args.episodes}/s{args.seed}: {int((is_open & (rew > 0.5)).sum())} rewarded opens of {int(is_open.sum())}")
