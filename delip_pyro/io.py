@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import functools
 import os
+import subprocess
 import tempfile
 from pathlib import Path
 from typing import Callable, Iterator
@@ -46,8 +48,30 @@ def atomic_write_json(path: str | os.PathLike, obj) -> None:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
 
 
+def git_commit(directory: str | os.PathLike) -> str | None:
+    """The commit checked out at ``directory`` ("<sha>-dirty" when tracked files under it changed),
+    or None outside a git checkout or without git."""
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=directory, capture_output=True, text=True, timeout=10)
+
+    try:
+        sha = git("rev-parse", "HEAD")
+        if sha.returncode != 0:
+            return None
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", ".").stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return sha.stdout.strip() + ("-dirty" if dirty else "")
+
+
+@functools.lru_cache(maxsize=1)
+def source_commit() -> str | None:
+    """The package source's commit: the version alone cannot tell two builds of it apart."""
+    return git_commit(Path(__file__).resolve().parent)
+
+
 def run_metadata(seed: int | None, config: dict | None = None, **extra) -> dict:
-    """What every result file records: the seed, the configuration and the package version."""
-    meta = {"seed": seed, "config": config or {}, "version": __version__}
+    """What every result file records: the seed, the configuration, the package version and its commit."""
+    meta = {"seed": seed, "config": config or {}, "version": __version__, "commit": source_commit()}
     meta.update(extra)
     return meta

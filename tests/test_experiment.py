@@ -25,7 +25,7 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
     assert len(records) == 12 and all(r["status"] == "ok" for r in records), [r.get("error") for r in records]
     for r in records:
         assert {"method", "episodes", "seed", "mean_return", "stderr_return", "mean_regret", "seconds_per_step",
-                "simulations_per_step", "config", "version", "variant", "train_episodes", "train_seconds"} <= set(r)
+                "simulations_per_step", "config", "version", "commit", "variant", "train_episodes", "train_seconds"} <= set(r)
         assert len(r["action_counts"]) == 3 and sum(r["action_counts"]) == 2 * 100  # 2 episodes of 100 steps
         # every DELIP model is diagnosed on held-out episodes of its own task
         if r["method"] == "delip":
@@ -33,6 +33,8 @@ def test_tiny_sweep_runs_end_to_end_and_resumes(tmp_path, capsys):
             assert 0 <= q["doors_found"] <= 4 and q["states"] == "exact" and q["episodes"] == 20
             assert q["heldout_elbo_per_step"] <= q["heldout_iwae_per_step"] + 0.05
             assert q["elbo_gap_per_step"] == pytest.approx(q["heldout_log_likelihood_per_step"] - q["heldout_elbo_per_step"])
+            # the goal's reward is kept as numbers, not only as found / not found
+            assert q["goal_reward_found"] == (q["goal_reward_peak"] > 0.5 and q["open_reward_max_elsewhere"] < 0.5)
         else:
             assert "model_quality" not in r
     ro = [r for r in records if r["variant"] == "rewards-only" and r["method"] in ("delip", "drqn")]

@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import subprocess
 from dataclasses import dataclass
 
 import numpy as np
@@ -11,7 +12,7 @@ import torch
 from delip_pyro.checkpoint import CheckpointError, capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
 from delip_pyro.config import add_dataclass_arguments, dataclass_from_arguments
 from delip_pyro.envs import DoorsConfig
-from delip_pyro.io import atomic_path, atomic_write_json, run_metadata
+from delip_pyro.io import atomic_path, atomic_write_json, git_commit, run_metadata, source_commit
 
 
 def test_atomic_path_keeps_old_file_on_failure(tmp_path):
@@ -33,6 +34,23 @@ def test_atomic_json_and_run_metadata(tmp_path):
     atomic_write_json(tmp_path / "r.json", meta)
     back = json.loads((tmp_path / "r.json").read_text())
     assert back["seed"] == 3 and back["config"] == {"a": 1} and back["method"] == "x" and "version" in back
+    assert back["commit"] == source_commit()
+
+
+def test_git_commit_names_the_checkout_and_marks_changed_tracked_files(tmp_path):
+    assert git_commit(tmp_path) is None  # not a checkout
+    def git(*args):
+        subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=tmp_path, check=True, capture_output=True)
+    git("init", "-q")
+    (tmp_path / "a.txt").write_text("one")
+    git("add", "a.txt")
+    git("commit", "-q", "-m", "one")
+    sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True, text=True).stdout.strip()
+    assert git_commit(tmp_path) == sha and len(sha) == 40
+    (tmp_path / "b.txt").write_text("untracked")  # untracked files do not make it dirty
+    assert git_commit(tmp_path) == sha
+    (tmp_path / "a.txt").write_text("two")
+    assert git_commit(tmp_path) == sha + "-dirty"
 
 
 def test_checkpoint_round_trip_and_kind_check(tmp_path):

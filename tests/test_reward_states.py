@@ -11,7 +11,7 @@ from delip_pyro.diagnostics.quality import DiagnosticConfig, evaluate_model, exa
 from delip_pyro.inference.init.start import InitConfig
 from delip_pyro.inference.loading import load_model_and_guide
 from delip_pyro.inference.model import ModelConfig
-from delip_pyro.inference.reward_states import PathGuide, heldout_score, posterior_paths
+from delip_pyro.inference.reward_states import PathGuide, PathScore, heldout_score, posterior_paths
 from delip_pyro.inference.training import TrainConfig, Trainer
 from delip_pyro.testing import embed_in_first_coordinate, reward_free_reference_checkpoint
 
@@ -71,6 +71,46 @@ def test_the_heldout_score_is_the_complete_data_log_likelihood(pretrained):
         lp += torch.distributions.Normal(r_loc, r_scale).log_prob(rew.reshape(-1)).sum()
         by_hand += float(lp) / 3
     assert heldout_score(model, paths, obs, act, rew) == pytest.approx(by_hand / act.numel(), rel=1e-4)
+
+
+def test_the_reward_site_alone_has_the_full_models_gradient_and_score_to_the_bit(pretrained):
+    import pyro
+    from pyro.infer import Trace_ELBO
+
+    _, model = pretrained
+    held = collect_random(6, seed=5, n_steps=30)
+    obs, act, rew = data_tensors(held)
+    paths = posterior_paths(model, obs, act, n_paths=4, seed=1)
+    model.train_reward_only = True
+    held_back = {p: p.requires_grad for p in model.parameters()}
+    for p in model.parameters():  # as the trainer holds the environment model
+        p.requires_grad_(any(p is q for q in model.reward.parameters()))
+    index, n_total = torch.tensor([4, 1, 3]), 6
+    grads = []
+    for full in (True, False):
+        guide = PathGuide(paths)
+        torch.manual_seed(0)  # the same path per episode for both
+        if full:
+            loss = Trace_ELBO().differentiable_loss(lambda: model.model(obs[index], act[index], rew[index], index=index, n_total=n_total),
+                                                    lambda: guide.guide(obs[index], act[index], rew[index], index=index, n_total=n_total))
+        else:
+            loss = Trace_ELBO().differentiable_loss(lambda: model.reward_model(guide.states(index), act[index], rew[index], index=index, n_total=n_total), lambda: None)
+        model.zero_grad()
+        loss.backward()
+        grads.append([p.grad.clone() for p in model.reward.parameters()])
+    model.train_reward_only = False
+    for p, flag in held_back.items():
+        p.requires_grad_(flag)
+    pyro.clear_param_store()
+    assert all(torch.equal(a, b) for a, b in zip(*grads)) and any(float(g.abs().max()) > 0 for g in grads[0])
+    # the held-out score with the environment's sites scored once, as the reward net changes
+    score = PathScore(model, paths, obs, act, rew)
+    assert score() == heldout_score(model, paths, obs, act, rew)
+    with torch.no_grad():
+        next(model.reward.parameters()).add_(0.1)
+    assert score() == heldout_score(model, paths, obs, act, rew)
+    with torch.no_grad():
+        next(model.reward.parameters()).sub_(0.1)
 
 
 def test_rewards_only_at_the_posterior_finds_the_goal_where_the_guide_does_not(pretrained, tmp_path):

@@ -264,7 +264,7 @@ def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -
     return {**_evaluate(agent, cell, config), "train_seconds": train_seconds, "model_quality": quality}
 
 
-QUALITY_KEYS = ("doors_found", "spurious_door_regions", "goal_reward_found", "heldout_elbo_per_step",
+QUALITY_KEYS = ("doors_found", "spurious_door_regions", "goal_reward_found", "goal_reward_peak", "open_reward_max_elsewhere", "heldout_elbo_per_step",
                 "heldout_iwae_per_step", "heldout_log_likelihood_per_step", "elbo_gap_per_step")
 
 

@@ -230,7 +230,7 @@ def _write_csv(rows: list[dict], columns, path) -> Path:
 
 
 QUALITY_CELL = ("cell_id", "variant", "train_episodes", "seed", "mean_return")
-QUALITY_DIAGNOSTIC = ("doors_found", "spurious_door_regions", "goal_reward_found", "r2_position", "guide_r2_position",
+QUALITY_DIAGNOSTIC = ("doors_found", "spurious_door_regions", "goal_reward_found", "goal_reward_peak", "open_reward_max_elsewhere", "r2_position", "guide_r2_position",
                       "heldout_elbo_per_step", "heldout_iwae_per_step", "heldout_log_likelihood_per_step", "elbo_gap_per_step")
 QUALITY_COLUMNS = QUALITY_CELL + ("model_ok",) + QUALITY_DIAGNOSTIC
 

@@ -24,7 +24,7 @@ from typing import Callable
 from tqdm.auto import tqdm
 
 from .. import __version__
-from ..io import atomic_write_json
+from ..io import atomic_write_json, source_commit
 from .summary import (comparison_rows, moved_goal_rows, plot_summary, quality_rows, read_results, summarise,
                       write_comparison_csv, write_moved_goal_csv, write_quality_csv, write_summary_csv)
 
@@ -354,7 +354,7 @@ def run_sweep(
     planned = list(_planned_before(out / "sweep.json") if resume else [])
     seen = set(planned)
     planned += [c.cell_id for c in cells if c.cell_id not in seen]
-    atomic_write_json(out / "sweep.json", {"config": config_dict, "version": __version__, "cells": len(planned), "planned": planned})
+    atomic_write_json(out / "sweep.json", {"config": config_dict, "version": __version__, "commit": source_commit(), "cells": len(planned), "planned": planned})
 
     done = {r["cell_id"] for r in read_results(results_path) if r.get("status") == "ok"}
     todo = [c for c in cells if c.cell_id not in done]

@@ -292,6 +292,32 @@ class DelipModel(nn.Module):
                     pyro.sample("reward", dist.Normal(r_loc.reshape(B, T), r_scale.reshape(B, T)).to_event(1), obs=rewards)
         return s
 
+    def reward_model(
+        self,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor,
+        index: torch.Tensor | None = None,
+        n_total: int | None = None,
+        likelihood_scale: torch.Tensor | float = 1.0,
+        register: bool = True,
+    ) -> None:
+        """The reward site of :meth:`model` alone, at given ``states [B, T, D]`` (``actions``, ``rewards
+        [B, T]``): Rewards-Only's M-step. With the environment model held its sites add a constant to
+        the ELBO and nothing to the reward net's gradient. Same plate and scales as :meth:`model`, so
+        the site's log-probability is the same number. ``register=False``: as in :meth:`model`."""
+        import pyro
+        import pyro.distributions as dist
+        from pyro import poutine
+
+        if register:
+            pyro.module("delip_reward", self.reward)
+        B, T = actions.shape
+        with pyro.plate("trajectories", n_total or B, subsample=index if index is not None else torch.arange(B)):
+            r_loc, r_scale = self.reward_params(states.reshape(B * T, -1), actions.reshape(-1))
+            with poutine.scale(scale=likelihood_scale):
+                pyro.sample("reward", dist.Normal(r_loc.reshape(B, T), r_scale.reshape(B, T)).to_event(1), obs=rewards)
+
     def _register(self) -> None:
         import pyro
 

@@ -2,12 +2,13 @@
 
 A pretrained model's reward-free posterior places the robot (exact R^2 0.94-0.99 on the grid) where
 its amortised guide may not (docs/findings.md#where-rewards-only-learns-the-reward). Rewards-Only
-draws paths from that posterior once for every episode, exactly on a grid for a 1-D latent and by
-the particle smoother (:mod:`.smoother`) for a larger one. It then fits the reward net by SVI with
-:class:`PathGuide`, which gives each episode one of its paths as a point mass. With the environment
-model held, the ``Trace_ELBO`` gradient in the reward net is then
-``E_posterior[grad log p(r | s, a)]``: the Monte Carlo EM step, and the reward stays a site of the
-Pyro model.
+draws paths from that posterior for every episode, exactly on a grid for a 1-D latent and by the
+particle smoother (:mod:`.smoother`) for a larger one, and fits the reward net by SVI at them:
+the Monte Carlo EM step. With the environment model held, the ``Trace_ELBO`` of the full model
+under :class:`PathGuide` (each episode at one of its paths, a point mass) has the reward net's
+gradient ``E_posterior[grad log p(r | s, a)]`` of the reward site alone; the training step runs that
+site (``DelipModel.reward_model``), which gives the same gradient without the environment's
+100 sites per episode, and the reward stays a site of the Pyro model.
 """
 
 from __future__ import annotations
@@ -85,3 +86,31 @@ def heldout_score(model, paths: torch.Tensor, obs: torch.Tensor, act: torch.Tens
         obs[rep], act[rep], rew[rep], rep,
     )
     return -loss / (M * act.numel())
+
+
+class PathScore:
+    """:func:`heldout_score` of fixed ``paths [N, M, T, D]`` as the reward net changes, to the bit:
+    the environment's sites, held, are scored once, and each call adds the reward site's
+    log-probability as ``Trace.log_prob_sum`` would (the reward site comes last in the trace)."""
+
+    @torch.no_grad()
+    def __init__(self, model, paths: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor):
+        from pyro import poutine
+        from pyro.poutine.util import prune_subsample_sites
+
+        N, M = paths.shape[:2]
+        rep = torch.arange(N, device=act.device).repeat(M)
+        guide = PathGuide(paths, draw="all")
+        self.model, self.paths, self.per = model, paths, M * act.numel()
+        self.states, self.act, self.rew, self.rep = guide.states(rep), act[rep], rew[rep], rep
+        guide_trace = poutine.trace(guide.guide).get_trace(obs[rep], self.act, None, rep)
+        env = poutine.trace(poutine.replay(model.model, trace=guide_trace)).get_trace(obs[rep], self.act, None, index=rep, register=False)
+        self.environment = prune_subsample_sites(env).log_prob_sum()
+
+    @torch.no_grad()
+    def __call__(self) -> float:
+        from pyro import poutine
+        from pyro.poutine.util import prune_subsample_sites
+
+        trace = poutine.trace(self.model.reward_model).get_trace(self.states, self.act, self.rew, index=self.rep, register=False)
+        return float(self.environment + prune_subsample_sites(trace).log_prob_sum()) / self.per

@@ -33,7 +33,7 @@ from .loading import CHECKPOINT_KIND, build
 from .model import ModelConfig
 from .init.grid_hmm import posterior_cells
 from .objectives import elbo_svi, evaluate_elbo, exact_posterior_svi, ramp, sleep_term, wake_sleep_svi
-from .reward_states import PathGuide, heldout_score, posterior_paths
+from .reward_states import PathGuide, PathScore, posterior_paths
 
 
 class NonFiniteLossError(TrainingError):
@@ -312,7 +312,7 @@ class Trainer:
         self._set_configs(data, resumed, pre, pretrained, model_config, guide_config, init_config, grid_config)
         self._build_networks(pre)
         self._prepare_data(data)
-        self.path_guide = self.heldout_paths = None
+        self.path_guide = self.heldout_paths = self.path_score = None  # path_score: the held-out paths' scorer
         if config.mode == "rewards-only":
             self._hold_all_but_the_reward_net()
             if config.reward_states == "posterior":
@@ -505,14 +505,17 @@ class Trainer:
 
     # (tensors positional, constants as keywords: what JitTrace_ELBO can trace)
     def _model_fn(self, obs, act, index, annealing, temper, rew=None, *, n_total):
-        """The model's Pyro program on a batch, annealed and tempered."""
+        """The model's Pyro program on a batch, annealed and tempered; Rewards-Only at the posterior:
+        its reward site alone at one of each episode's paths (the M-step; inference/reward_states.py)."""
+        if self.path_guide is not None:
+            return self.model.reward_model(self.path_guide.states(index), act, rew, index=index, n_total=n_total, likelihood_scale=temper)
         return self.model.model(obs, act, rew, index=index, n_total=n_total, annealing=annealing, likelihood_scale=temper)
 
     def _guide_fn(self, obs, act, index, annealing, temper, rew=None, *, n_total):
-        """The guide's Pyro program on a batch (registered unless only the reward net learns; the
-        posterior's paths for Rewards-Only at the posterior)."""
+        """The guide's Pyro program on a batch (registered unless only the reward net learns); none
+        for Rewards-Only at the posterior, whose states are the posterior's paths."""
         if self.path_guide is not None:
-            return self.path_guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing)
+            return None
         return self.guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing, register=self.config.mode != "rewards-only")
 
     @torch.no_grad()
@@ -758,8 +761,10 @@ class Trainer:
         """The held-out ELBO per step of this epoch: the guide's, or (Rewards-Only at the posterior)
         that of the posterior's paths."""
         if self.heldout_paths is not None:
-            obs, act, rew = data_tensors(self.eval_data, self.device, with_rewards=True)
-            return heldout_score(self.model, self.heldout_paths, obs, act, rew)
+            if self.path_score is None or self.path_score.paths is not self.heldout_paths:
+                obs, act, rew = data_tensors(self.eval_data, self.device, with_rewards=True)
+                self.path_score = PathScore(self.model, self.heldout_paths, obs, act, rew)
+            return self.path_score()
         return evaluate_elbo(self.model, self.guide, self.eval_data, seed=self.seed + self.epoch, use_rewards=self.use_rewards)
 
     def _svi_step(self, idx: np.ndarray, ann: torch.Tensor, temper: torch.Tensor) -> float:
