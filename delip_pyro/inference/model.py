@@ -288,8 +288,7 @@ class DelipModel(nn.Module):
                     obs=observations,
                 )
                 if rewards is not None:
-                    r_loc, r_scale = self.reward_params(flat, actions.reshape(-1))
-                    pyro.sample("reward", dist.Normal(r_loc.reshape(B, T), r_scale.reshape(B, T)).to_event(1), obs=rewards)
+                    self._reward_site(flat, actions, rewards)
         return s
 
     def reward_model(
@@ -307,16 +306,23 @@ class DelipModel(nn.Module):
         the ELBO and nothing to the reward net's gradient. Same plate and scales as :meth:`model`, so
         the site's log-probability is the same number. ``register=False``: as in :meth:`model`."""
         import pyro
-        import pyro.distributions as dist
         from pyro import poutine
 
         if register:
             pyro.module("delip_reward", self.reward)
         B, T = actions.shape
         with pyro.plate("trajectories", n_total or B, subsample=index if index is not None else torch.arange(B)):
-            r_loc, r_scale = self.reward_params(states.reshape(B * T, -1), actions.reshape(-1))
             with poutine.scale(scale=likelihood_scale):
-                pyro.sample("reward", dist.Normal(r_loc.reshape(B, T), r_scale.reshape(B, T)).to_event(1), obs=rewards)
+                self._reward_site(states.reshape(B * T, -1), actions, rewards)
+
+    def _reward_site(self, flat: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor) -> None:
+        """The reward site ``p(r | s, a)`` of both Pyro views: states ``flat [B * T, D]``, ``actions`` and ``rewards [B, T]``."""
+        import pyro
+        import pyro.distributions as dist
+
+        B, T = actions.shape
+        r_loc, r_scale = self.reward_params(flat, actions.reshape(-1))
+        pyro.sample("reward", dist.Normal(r_loc.reshape(B, T), r_scale.reshape(B, T)).to_event(1), obs=rewards)
 
     def _register(self) -> None:
         import pyro
