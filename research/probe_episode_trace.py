@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     p.add_argument("--clip-open", type=float, help="plan with the 'open' reward at most 0 where it is below this")
     args = p.parse_args(argv)
     cell = Cell.from_id(args.cell)
-    ckpt = args.sweep / "cells" / args.cell.replace("/", "_") / "model.pt"
+    ckpt = cell.workdir(args.sweep) / "model.pt"
     if cell.method != "delip" or not ckpt.exists():
         print(f"{ckpt}: not found; --cell must be a finished DELIP cell of --sweep", file=sys.stderr)
         return 2

@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     if cell.method != "delip" or cell.variant == "full-env":
         print(f"--cell {args.cell}: needs a Rewards-Only or moved-goal DELIP cell", file=sys.stderr)
         return 2
-    theirs = args.sweep / "cells" / args.cell.replace("/", "_") / "model.pt"
+    theirs = cell.workdir(args.sweep) / "model.pt"
     pretrained = args.sweep / "shared" / f"delip-pretrain-s{cell.seed}" / "model.pt"
     for path in (theirs, pretrained):
         if not path.exists():
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
             return 2
     config = preset("paper", **{k: v for k, v in json.loads((args.sweep / "sweep.json").read_text())["config"].items()
                                 if k.startswith("delip_")})
-    ours = args.work / args.cell.replace("/", "_") / "model.pt"
+    ours = cell.workdir(args.work) / "model.pt"
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     Trainer(training_data(cell, config), ours, cell.seed, config=_delip_train_config(config, "rewards-only"), pretrained=pretrained,

@@ -46,6 +46,8 @@ def run(cell, config, deps, workdir):
         raise RuntimeError("boom at %d" % cell.train_episodes)
     for p in deps.values():
         assert (p / "built").exists()
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / "cell.txt").write_text(cell.cell_id)
     n = cell.train_episodes or 1000
     ret = 10.0 + cell.seed + (n / 100.0 if cell.method == "learner" else 50.0)
     return {"method": cell.method, "episodes": 4, "mean_return": ret, "stderr_return": 1.0,

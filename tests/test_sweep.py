@@ -49,6 +49,8 @@ def test_sweep_runs_records_failures_and_resumes(tmp_path, workers):
     errors = [r for r in records if r["status"] == "error"]
     assert len(errors) == 2 and "boom at 100" in errors[0]["error"]
     assert (out / "summary.csv").exists() and (out / "return_regret.png").stat().st_size > 10_000
+    # each finished cell worked in its own folder, the one its Cell names
+    assert all((c.workdir(out) / "cell.txt").read_text() == c.cell_id for c in cells if c.cell_id not in res.failed)
     # the shared dependency was built once per seed, not once per cell
     assert sorted(_lines(tmp_path / "log" / "builds.txt")) == ["pre-s0", "pre-s1"]
     # a second run without --resume refuses to touch the results

@@ -49,6 +49,10 @@ class Cell:
         variant, method, n, seed = cell_id.split("/")
         return cls(variant, method, None if n == "ref" else int(n[1:]), int(seed[1:]))
 
+    def workdir(self, sweep_dir: str | os.PathLike) -> Path:
+        """The folder of this cell's files (its model, its agent) under a sweep's directory."""
+        return Path(sweep_dir) / "cells" / self.cell_id.replace("/", "_")
+
 
 @dataclass(frozen=True)
 class Dependency:
@@ -294,7 +298,7 @@ def _run_graph(executor, todo, deps_of, missing, dep_path, config, registry, out
                 bar.update(1)
             elif all(k in built for k in keys):
                 deps = {k: str(dep_path[k]) for k in keys}
-                tasks[executor.submit(_execute_cell, c, registry[c.method], config, deps, str(out / "cells" / c.cell_id.replace("/", "_")))] = c
+                tasks[executor.submit(_execute_cell, c, registry[c.method], config, deps, str(c.workdir(out)))] = c
             else:
                 still.append(c)
         waiting = still

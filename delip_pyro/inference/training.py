@@ -430,7 +430,12 @@ class Trainer:
         n, seed = self.config.reward_paths, self.seed + 7919 * self.paths_step
         obs, act, rew = data_tensors(self.eval_data, self.device, with_rewards=True)
         self.path_guide = PathGuide(posterior_paths(self.model, self.obs, self.act, n, seed=seed, rew=self.rew if with_rewards else None))
-        self.heldout_paths = posterior_paths(self.model, obs, act, n, seed=seed + 1, rew=rew if with_rewards else None)
+        self._hold_out(posterior_paths(self.model, obs, act, n, seed=seed + 1, rew=rew if with_rewards else None))
+
+    def _hold_out(self, paths: torch.Tensor) -> None:
+        """Keep ``paths [N, M, T, D]`` of the held-out episodes, with the scorer of each epoch."""
+        obs, act, rew = data_tensors(self.eval_data, self.device, with_rewards=True)
+        self.heldout_paths, self.path_score = paths, PathScore(self.model, paths, obs, act, rew)
 
     def _maybe_redraw_paths(self) -> None:
         """Monte Carlo EM: new paths given the rewards once ``reward_redraw_steps`` steps have passed
@@ -650,7 +655,8 @@ class Trainer:
         paths = ck.get("posterior_paths")
         if self.path_guide is not None and paths is not None:
             self.path_guide = PathGuide(paths["train"].to(self.device))
-            self.heldout_paths, self.paths_step = paths["heldout"].to(self.device), paths["step"]
+            self._hold_out(paths["heldout"].to(self.device))
+            self.paths_step = paths["step"]
         restore_rng_state(ck["rng"])
 
     def _log(self, row: dict, fresh: bool) -> None:
@@ -760,10 +766,7 @@ class Trainer:
     def _heldout_elbo(self) -> float:
         """The held-out ELBO per step of this epoch: the guide's, or (Rewards-Only at the posterior)
         that of the posterior's paths."""
-        if self.heldout_paths is not None:
-            if self.path_score is None or self.path_score.paths is not self.heldout_paths:
-                obs, act, rew = data_tensors(self.eval_data, self.device, with_rewards=True)
-                self.path_score = PathScore(self.model, self.heldout_paths, obs, act, rew)
+        if self.path_score is not None:
             return self.path_score()
         return evaluate_elbo(self.model, self.guide, self.eval_data, seed=self.seed + self.epoch, use_rewards=self.use_rewards)
 
