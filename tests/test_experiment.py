@@ -186,3 +186,20 @@ def test_status_names_only_the_shared_builds_that_cells_left_need(tmp_path):
          "seed": 0, "status": "ok", "wall_seconds": 5.0}) + "\n")
     status = sweep_status(tmp_path)  # seed 0's pretraining was never built here, but no cell left needs it
     assert status["left"] == ["rewards-only/drqn/n10/s1"] and status["shared_missing"] == ["drqn-pretrain-s1"]
+
+
+def test_status_counts_a_cell_as_resume_would(tmp_path):
+    from dataclasses import asdict
+
+    from delip_pyro.experiments.status import sweep_status
+
+    config = preset("tiny", variants=("full-env",), methods=("drqn",), train_episodes=(10, 20, 30), seeds=(0,))
+    (tmp_path / "sweep.json").write_text(json.dumps({"config": asdict(config)}))
+    rec = lambda n, status: {"cell_id": f"full-env/drqn/n{n}/s0", "variant": "full-env", "method": "drqn", "train_episodes": n,
+                             "seed": 0, "status": status, "wall_seconds": 5.0}
+    # n10 failed, then a resumed run finished it; n20 has only failed; n30 finished, and a later
+    # record of it failed: --resume skips every cell with a finished record, so n30 is not left
+    records = [rec(10, "error"), rec(20, "error"), rec(30, "ok"), rec(10, "ok"), rec(30, "error")]
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    status = sweep_status(tmp_path)
+    assert status["finished"] == 2 and status["failed"] == ["full-env/drqn/n20/s0"] and status["left"] == ["full-env/drqn/n20/s0"]

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .methods import REGISTRY, ExperimentConfig
-from .summary import read_results
+from .summary import finished, read_results
 from .sweep import DONE_MARKER, Cell, duration, plan_cells, resolve
 
 
@@ -36,14 +36,14 @@ def sweep_status(out_dir: str | os.PathLike) -> dict:
     out = Path(out_dir)
     config, cells = _sweep(out)
     cells = cells or plan_cells(config.variants, config.methods, config.train_episodes, config.seeds, REGISTRY)
-    latest = {r["cell_id"]: r for r in read_results(out / "results.jsonl")}
-    planned = {c.cell_id for c in cells}
-    ok = {k for k, r in latest.items() if r.get("status") == "ok"}
-    failed = sorted(k for k, r in latest.items() if r.get("status") != "ok" and k in planned)
+    records = read_results(out / "results.jsonl")
+    done = finished(records)  # the rule by which --resume skips a cell
+    planned, ok = {c.cell_id for c in cells}, set(done)
+    failed = sorted({r["cell_id"] for r in records if r.get("status", "ok") != "ok"} & planned - ok)
     left = [c for c in cells if c.cell_id not in ok]
     seconds, sized = defaultdict(list), defaultdict(list)
-    for r in latest.values():
-        if r.get("status") == "ok" and "wall_seconds" in r:
+    for r in done.values():
+        if "wall_seconds" in r:
             seconds[(r["variant"], r["method"])].append(float(r["wall_seconds"]))
             sized[(r["variant"], r["method"], r.get("train_episodes"))].append(float(r["wall_seconds"]))
     every = [s for v in seconds.values() for s in v]

@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from .. import __version__
 from ..io import atomic_write_json, source_commit
-from .summary import (comparison_rows, moved_goal_rows, plot_summary, quality_rows, read_results, summarise,
+from .summary import (comparison_rows, finished, moved_goal_rows, plot_summary, quality_rows, read_results, summarise,
                       write_comparison_csv, write_moved_goal_csv, write_quality_csv, write_summary_csv)
 
 
@@ -360,7 +360,7 @@ def run_sweep(
     planned += [c.cell_id for c in cells if c.cell_id not in seen]
     atomic_write_json(out / "sweep.json", {"config": config_dict, "version": __version__, "commit": source_commit(), "cells": len(planned), "planned": planned})
 
-    done = {r["cell_id"] for r in read_results(results_path) if r.get("status") == "ok"}
+    done = set(finished(read_results(results_path)))
     todo = [c for c in cells if c.cell_id not in done]
     skipped = len(cells) - len(todo)
 
