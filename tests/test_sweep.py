@@ -216,7 +216,8 @@ def test_the_figure_has_a_panel_per_variant_in_the_papers_order(tmp_path, monkey
     assert [ax.get_title() for ax in fig.axes[:3]] == ["full-env", "rewards-only", "changed-reward"]
 
 
-def test_a_sweep_stopped_by_sigterm_stops_its_workers(tmp_path):
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+def test_a_sweep_stopped_by_a_signal_stops_its_workers(tmp_path, sig):
     import os
     import signal
     import subprocess
@@ -239,7 +240,7 @@ def test_a_sweep_stopped_by_sigterm_stops_its_workers(tmp_path):
         time.sleep(0.2)
     pids = [int(p) for p in _lines(pids_file)]
     assert len(pids) == 2, "the two cells did not start"
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(getattr(signal, sig))  # SIGTERM stops the pool; after SIGKILL each worker sees itself orphaned
     assert proc.wait(timeout=60) != 0
 
     def alive(pid):

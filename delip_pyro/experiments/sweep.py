@@ -121,12 +121,22 @@ def _build_dependency(dep: Dependency, config, path: str) -> tuple[str, str | No
 
 
 def _worker_init(threads: int) -> None:
+    """A pool worker's setup: its torch threads, and a watch that ends the worker once its sweep
+    is gone (a sweep killed by SIGKILL cannot stop its workers, and they would go on writing)."""
     try:
         import torch
 
         torch.set_num_threads(threads)
     except ImportError:  # pragma: no cover - torch is a dependency
         pass
+    threading.Thread(target=_exit_when_orphaned, args=(os.getppid(),), daemon=True).start()
+
+
+def _exit_when_orphaned(parent: int, every_s: float = 1.0) -> None:
+    """End this process once its parent ``parent`` has died (the process is then adopted)."""
+    while os.getppid() == parent:
+        time.sleep(every_s)
+    os._exit(1)
 
 
 @dataclass(eq=False)
