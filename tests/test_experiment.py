@@ -203,3 +203,20 @@ def test_status_counts_a_cell_as_resume_would(tmp_path):
     (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     status = sweep_status(tmp_path)
     assert status["finished"] == 2 and status["failed"] == ["full-env/drqn/n20/s0"] and status["left"] == ["full-env/drqn/n20/s0"]
+
+
+def test_a_delip_cell_whose_training_diverged_plans_with_the_kept_checkpoint(tmp_path, monkeypatch):
+    from delip_pyro.experiments.methods import run_delip
+    from delip_pyro.experiments.sweep import Cell
+    from delip_pyro.inference.training import DivergenceError, Trainer
+
+    real_run = Trainer.run
+
+    def diverging_run(self, *args, **kwargs):  # trains, keeps its checkpoint, then reports a divergence
+        real_run(self, *args, **kwargs)
+        raise DivergenceError(f"training diverged at epoch {self.epoch}; the last good checkpoint {self.out} was kept")
+
+    monkeypatch.setattr(Trainer, "run", diverging_run)
+    record = run_delip(Cell("full-env", "delip", 10, 0), preset("tiny", eval_episodes=2), {}, tmp_path)
+    assert record["diverged"].startswith("training diverged at epoch") and (tmp_path / "model.pt").exists()
+    assert record["episodes"] == 2 and record["model_quality"]["doors_found"] >= 0

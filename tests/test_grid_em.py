@@ -13,6 +13,7 @@ from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.diagnostics.regions import on_centres
 from delip_pyro.envs import DoorsPOMDP
 from delip_pyro.inference.init.grid_em import (
+    AnchorError,
     GridEMConfig,
     GridEMError,
     LandmarkWarning,
@@ -226,6 +227,24 @@ def test_without_landmarks_the_fit_falls_back_to_the_flat_start(walls_data):
     with pytest.warns(LandmarkWarning):  # an anchored start falls back too
         fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), GridEMConfig(iters=1, walls_at=0, start="walls"))
     assert fit.landmarks is None
+
+
+def test_landmarks_that_cannot_be_placed_leave_the_fit_unanchored(walls_data):
+    # frames that must share more steps than the data have: the rebuild cannot set the distance,
+    # and EM goes on with its own maps, saying why, where it would have stopped with an error
+    obs, act, rew = _tensors(walls_data.subset(slice(0, 100)))
+    config = GridEMConfig(iters=3, walls_at=2, landmarks=(0, 1), min_anchor_overlap=10**9)
+    with pytest.raises(AnchorError, match="too few steps are placed from both landmarks"):
+        wall_anchored_maps(obs, act, rew, (-1.0, 1.0, 0.0), config.grid(), obs.mean((0, 1)), rew.mean(), config)
+    lines = []
+    with pytest.warns(LandmarkWarning, match=r"landmarks \[0, 1\] could not be placed \(too few steps.*not anchored"):
+        fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), config, log=lines.append)
+    assert fit.landmarks is None and fit.landmark_distance is None and len(fit.history) == 3
+    assert fit.landmark_search["anchored"] is False and "too few steps" in fit.landmark_search["reason"]
+    assert fit.landmark_search["source"] == "given" and not any("rebuilt" in line for line in lines)
+    with pytest.warns(LandmarkWarning, match="could not be placed"):  # an anchored start falls back to the flat one
+        fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), GridEMConfig(iters=1, walls_at=0, start="walls", min_anchor_overlap=10**9))
+    assert fit.landmarks is None and np.isfinite(fit.final_ll)
 
 
 def test_named_landmarks_override_the_search(walls_data):

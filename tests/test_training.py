@@ -261,6 +261,12 @@ def test_a_falling_elbo_with_a_falling_likelihood_stops_and_keeps_the_last_good_
     assert (tmp_path / "m.pt").read_bytes() == before
     tr.saved_exact = saved - 100.0  # the exact likelihood rose: a falling ELBO alone is no divergence
     tr._check_divergence()
+    tol = tr.config.divergence_tolerance
+    tr.saved_exact = saved + tol / 2  # fell, by less than the tolerance: the held-out episodes' noise
+    tr._check_divergence()
+    tr.saved_exact = saved + 2 * tol
+    with pytest.raises(DivergenceError):
+        tr._check_divergence()
     with pytest.raises(ValueError, match="divergence_epochs"):
         TrainConfig(divergence_epochs=-1)
 

@@ -243,7 +243,7 @@ def pretrain_drqn(config: ExperimentConfig, path: Path, seed: int) -> None:
 # --- the methods ------------------------------------------------------------------------------
 def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:
     from ..inference.loading import load_model
-    from ..inference.training import Trainer
+    from ..inference.training import DivergenceError, Trainer
     from ..planning.agents import DELIPAgent
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -256,12 +256,16 @@ def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -
         (pre,) = deps.values()
         mode, pretrained = "rewards-only", pre / "model.pt"
     tc = _delip_train_config(config, mode)
-    Trainer(data, ckpt, cell.seed, config=tc, pretrained=pretrained, progress=False, force=True, init_config=_delip_init(config)).run()
+    diverged = None
+    try:
+        Trainer(data, ckpt, cell.seed, config=tc, pretrained=pretrained, progress=False, force=True, init_config=_delip_init(config)).run()
+    except DivergenceError as e:  # the trainer kept its last good checkpoint: the cell plans with it, as a user would
+        diverged = str(e)
     train_seconds = time.perf_counter() - t0
     quality = model_quality(ckpt, cell, config)
     pomcp, filt = _planning_configs(config)
     agent = DELIPAgent(load_model(ckpt), pomcp, filt, seed=cell.seed)
-    return {**_evaluate(agent, cell, config), "train_seconds": train_seconds, "model_quality": quality}
+    return {**_evaluate(agent, cell, config), "train_seconds": train_seconds, "model_quality": quality, "diverged": diverged}
 
 
 QUALITY_KEYS = ("doors_found", "spurious_door_regions", "goal_reward_found", "goal_reward_peak", "open_reward_max_elsewhere", "heldout_elbo_per_step",

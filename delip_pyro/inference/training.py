@@ -104,8 +104,11 @@ class TrainConfig:
     patience: int = 100  # stop when the held-out ELBO has not improved for this many epochs; 0: never
     min_improvement: float = 1e-4  # nats per step, for patience
     # stop when the held-out ELBO has fallen this many epochs in a row and (1-D latents) the model's exact
-    # held-out log-likelihood is below the last checkpoint's; checkpoints wait while it falls. 0: never
+    # held-out log-likelihood is more than divergence_tolerance nats per step below the last
+    # checkpoint's; checkpoints wait while it falls. 0: never. The tolerance keeps a few held-out
+    # episodes' noise from stopping a small dataset's run, whose epochs are single steps
     divergence_epochs: int = 5
+    divergence_tolerance: float = 0.1
     checkpoint_every: int = 10
     # the objective: "trace" (Trace_ELBO), "jit" (its compiled twin) or "iwae": RenyiELBO with alpha 0,
     # the importance-weighted bound of iwae_particles guide draws per trajectory
@@ -167,7 +170,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0 or None (by the start), got {getattr(self, name)}")
         if self.max_steps is not None and self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0 or None (by the mode), got {self.max_steps}")
-        for name in ("reward_redraw_steps", "reward_redraw_after", "divergence_epochs", "freeze_transition_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+        for name in ("reward_redraw_steps", "reward_redraw_after", "divergence_epochs", "divergence_tolerance", "freeze_transition_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.temper_start <= 1:
@@ -709,13 +712,13 @@ class Trainer:
 
     def _check_divergence(self) -> None:
         """Stop with the last good checkpoint kept if the held-out ELBO has fallen ``divergence_epochs``
-        epochs in a row and the exact likelihood is below the last checkpoint's."""
+        epochs in a row and the exact likelihood is ``divergence_tolerance`` below the last checkpoint's."""
         n = self.config.divergence_epochs
         # Rewards-Only holds the environment model: a falling held-out score is the reward's fit, not drift
         if not n or self.falling_epochs < n or self.config.mode == "rewards-only":
             return
         exact = self._exact_heldout()
-        if exact is not None and self.saved_exact is not None and exact >= self.saved_exact:
+        if exact is not None and self.saved_exact is not None and exact >= self.saved_exact - self.config.divergence_tolerance:
             return
         change = "" if exact is None else f" while the model's exact held-out log-likelihood fell from {self.saved_exact:.3f} to {exact:.3f} nats per step"
         raise DivergenceError(

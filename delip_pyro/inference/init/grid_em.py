@@ -27,8 +27,13 @@ class GridEMError(ValueError):
     """The grid EM cannot run on these data or settings; the message says why."""
 
 
+class AnchorError(GridEMError):
+    """The two landmarks' dead-reckoned frames share too few steps to set their distance."""
+
+
 class LandmarkWarning(UserWarning):
-    """No signal in the data qualifies as a landmark: the grid EM runs without the anchored rebuild."""
+    """No signal in the data qualifies as a landmark, or the landmarks cannot be placed: the grid EM
+    runs without the anchored rebuild."""
 
 
 @dataclass(frozen=True)
@@ -294,7 +299,7 @@ def wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config: Gri
             best, best_w = score, shift * bw
     if best_w is None:
         n_both = int((frames[0][1].any(1) & frames[1][1].any(1)).sum())
-        raise GridEMError(
+        raise AnchorError(
             f"too few steps are placed from both landmarks (channels {list(config.landmarks)}; {n_both} of {B} "
             f"episodes see both) to set their distance; use more episodes or a lower min_anchor_overlap"
         )
@@ -371,7 +376,9 @@ def fit_grid_em(
     With ``config.landmarks`` None the landmarks are found in ``obs`` (:func:`find_landmarks`);
     where no pair qualifies, the fit falls back to the unanchored flat start (no rebuild, as
     ``walls_at`` 0 and ``start`` "flat"), says why in a :class:`LandmarkWarning` and the log, and
-    records it in ``GridFit.landmark_search``. Such a fit often misses doors
+    records it in ``GridFit.landmark_search``. Landmarks whose frames share too few steps to be
+    placed (few episodes) fall back the same way, from the point of the rebuild, with
+    ``landmark_search["anchored"]`` False. Such a fit often misses doors
     (docs/findings.md#why-the-grid-em-start); naming the landmarks anchors it."""
     config = config or GridEMConfig()
     t0 = time.perf_counter()
@@ -389,8 +396,11 @@ def fit_grid_em(
     if start_maps is not None:
         o_map, r_map = (m.clone() if m is not None else None for m in start_maps)
     elif config.start == "walls":
-        o_map, r_map, distance, moves = _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config)
-    else:
+        try:
+            o_map, r_map, distance, moves = _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config)
+        except AnchorError as e:
+            config, landmark_search = _unanchored(config, landmark_search, e, log)
+    if start_maps is None and config.start == "flat":
         o_map = prior_o + config.init_noise * torch.randn(G, obs.shape[-1], generator=gen, dtype=dtype)
         r_map = None if rew is None else prior_r + config.init_noise * torch.randn(G, A, generator=gen, dtype=dtype)
     scale = resolvable_scale(grid, config.move_scale())
@@ -398,10 +408,13 @@ def fit_grid_em(
     history = []
     for it in range(config.iters):
         if config.walls_at and it + 1 == config.walls_at:
-            o_map, r_map, distance, moves = _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config)
-            P = move_matrices(grid, moves, scale, config.clip)
-            if log:
-                log(f"grid EM: maps rebuilt from the landmarks at iteration {it + 1}, {distance:.1f} apart, moves {[round(m, 2) for m in moves]}")
+            try:
+                o_map, r_map, distance, moves = _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config)
+                P = move_matrices(grid, moves, scale, config.clip)
+                if log:
+                    log(f"grid EM: maps rebuilt from the landmarks at iteration {it + 1}, {distance:.1f} apart, moves {[round(m, 2) for m in moves]}")
+            except AnchorError as e:  # EM goes on with its own maps
+                config, landmark_search = _unanchored(config, landmark_search, e, log)
         sub = episodes_at(it) if episodes_at is not None else slice(None)
         o, a = obs[sub], act[sub]
         r = rew[sub] if rew is not None else None
@@ -422,6 +435,17 @@ def fit_grid_em(
     ll, gamma = smooth(log_p0, P, emission_log_density(obs, act, rew, o_map, r_map, sd), act)
     return GridFit(grid, o_map, r_map, moves, gamma.sum((0, 1)), history, float(ll.mean() / act.shape[1]), distance,
                    time.perf_counter() - t0, config.landmarks if config.anchored() else None, landmark_search)
+
+
+def _unanchored(config: GridEMConfig, search: dict | None, error: AnchorError, log) -> tuple[GridEMConfig, dict]:
+    """The fit's settings and landmark report once its landmarks could not be placed: not anchored
+    (flat, no rebuild), with a :class:`LandmarkWarning` and a log line that say why."""
+    message = (f"grid EM: the landmarks {list(config.landmarks)} could not be placed ({error}); the maps are not "
+               f"anchored (no rebuild), and such a fit often misses doors")
+    warnings.warn(message, LandmarkWarning, stacklevel=3)
+    if log:
+        log(message)
+    return replace(config, start="flat", walls_at=0), {**(search or {}), "anchored": False, "reason": str(error)}
 
 
 def _choose_landmarks(obs, act, config: GridEMConfig, n_actions: int, log) -> tuple[GridEMConfig, dict | None]:
