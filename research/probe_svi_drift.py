@@ -54,6 +54,10 @@ VARIANTS = {
     # from the model's exact posterior (forward KL on real data, as the guide's start), every step
     "elbo+exact1": {"exact_guide_weight": 1.0},
     "elbo+exact0.1": {"exact_guide_weight": 0.1},
+    # the maps held (TrainConfig.hold_maps_epochs): the observation and reward means stay the start's
+    # while their variances, the transition and the guide learn; then joint
+    "maps_held": {"hold_maps_epochs": 1000},
+    "maps_held3": {"hold_maps_epochs": 3},
 }
 
 

@@ -169,6 +169,27 @@ def test_freeze_transition_holds_it_for_the_first_epochs_only(data, tmp_path):
         TrainConfig(freeze_transition_epochs=-1)
 
 
+def test_held_maps_keep_the_means_while_their_variances_learn(data, tmp_path):
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=2, hold_maps_epochs=2, freeze_transition_epochs=0)
+    m0 = {n: p.detach().clone() for n, p in tr.model.named_parameters()}
+    tr.run()
+    K = tr.model.obs_dim
+    now = dict(tr.model.named_parameters())
+    # the hidden layers and the mean rows of the last layers stay; the log-variance rows and the transition learn
+    for net, n_means in (("observation", K), ("reward", 1)):
+        assert all(torch.equal(m0[f"{net}.{i}.{w}"], now[f"{net}.{i}.{w}"]) for i in (0, 2) for w in ("weight", "bias"))
+        assert torch.equal(m0[f"{net}.4.weight"][:n_means], now[f"{net}.4.weight"][:n_means])
+        assert torch.equal(m0[f"{net}.4.bias"][:n_means], now[f"{net}.4.bias"][:n_means])
+        assert not torch.equal(m0[f"{net}.4.weight"][n_means:], now[f"{net}.4.weight"][n_means:])
+    assert not torch.equal(m0["transition.offset"], now["transition.offset"])
+    assert "observation and reward means held: epochs 1-2" in tr.schedule.describe()
+    tr.run(max_epochs=3)  # then the means learn too
+    assert not torch.equal(m0["observation.0.weight"], tr.model.observation[0].weight)
+    assert not torch.equal(m0["observation.4.weight"][:K], tr.model.observation[4].weight[:K])
+    with pytest.raises(ValueError, match="hold_maps_epochs"):
+        TrainConfig(hold_maps_epochs=-1)
+
+
 def test_freeze_model_trains_only_the_guide_first(data, tmp_path):
     tr = _trainer(data, tmp_path / "m.pt", max_epochs=2, freeze_model_epochs=2, freeze_transition_epochs=0)
     m0 = {n: p.detach().clone() for n, p in tr.model.named_parameters()}

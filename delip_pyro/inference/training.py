@@ -90,6 +90,11 @@ class TrainConfig:
     # epochs at the start with the whole model held, only the guide learning. None: none (joint
     # training from the first epoch; docs/findings.md#does-joint-svi-keep-the-model)
     freeze_model_epochs: int | None = None
+    # epochs at the start with the observation and reward means held (their nets' hidden layers and
+    # the mean rows of their last layers), while their variances, the transition and the guide learn.
+    # 0: off. Measured (docs/findings.md#holding-the-maps): held throughout, joint SVI kept every
+    # door on seeds where training the means bends them
+    hold_maps_epochs: int = 0
     # KL annealing: latent sites scaled from min_annealing to 1; 0: off. None: by the start (20 after a
     # random start; none after a grid-em one, whose guide already matches the model's posterior)
     annealing_epochs: int | None = None
@@ -170,7 +175,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0 or None (by the start), got {getattr(self, name)}")
         if self.max_steps is not None and self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0 or None (by the mode), got {self.max_steps}")
-        for name in ("reward_redraw_steps", "reward_redraw_after", "divergence_epochs", "divergence_tolerance", "freeze_transition_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+        for name in ("reward_redraw_steps", "reward_redraw_after", "divergence_epochs", "divergence_tolerance", "freeze_transition_epochs", "hold_maps_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.temper_start <= 1:
@@ -215,13 +220,15 @@ class Schedule:
     annealing_epochs: int
     lr: float
     guide_lr: float | None = None  # None: lr
+    maps_held_until: int = 0  # the observation and reward means (TrainConfig.hold_maps_epochs)
 
     def describe(self) -> str:
         """One line for the training log: which parts train, and which variances are clamped, when."""
         def span(n):
             return "none" if n <= 0 else f"epochs 1-{n}"
 
-        return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; "
+        maps = "" if self.maps_held_until <= 0 else f"observation and reward means held: {span(self.maps_held_until)}; "
+        return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; {maps}"
                 f"variances clamped: {span(self.clamp_until)}; transition's variance clamped: {span(self.transition_clamp_until)}; "
                 f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch; lr {self.lr:g}"
                 + ("" if self.guide_lr is None else f", the guide's {self.guide_lr:g}"))
@@ -247,6 +254,7 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
         annealing_epochs=pick(config.annealing_epochs, 0, 20),
         lr=pick(config.lr, 3e-4, 3e-3),
         guide_lr=config.guide_lr,
+        maps_held_until=config.hold_maps_epochs,
     )
 
 
@@ -314,6 +322,7 @@ class Trainer:
         pre = load_checkpoint(pretrained, CHECKPOINT_KIND) if resumed is None and config.mode == "rewards-only" else None
         self._set_configs(data, resumed, pre, pretrained, model_config, guide_config, init_config, grid_config)
         self._build_networks(pre)
+        self._mask_held_means()
         self._prepare_data(data)
         self.path_guide = self.heldout_paths = self.path_score = None  # path_score: the held-out paths' scorer
         if config.mode == "rewards-only":
@@ -587,13 +596,27 @@ class Trainer:
         if self.config.mode == "rewards-only":
             return
         model_on = epoch >= self.schedule.model_held_until
+        self._maps_held = epoch < self.schedule.maps_held_until
+        last = {f"{net}.{len(getattr(self.model, net)) - 1}." for net in ("observation", "reward")}
         for name, p in self.model.named_parameters():
             if name.startswith("prior_"):
                 p.requires_grad_(model_on and self.model_config.learn_prior)
             elif name.startswith("transition."):
                 p.requires_grad_(epoch >= self.schedule.transition_held_until)
+            elif name.startswith(("observation.", "reward.")) and not name.startswith(tuple(last)):
+                p.requires_grad_(model_on and not self._maps_held)
             else:
                 p.requires_grad_(model_on)
+
+    def _mask_held_means(self) -> None:
+        """Zero, while the maps are held, the gradient of the mean rows of the observation and reward
+        nets' last layers (their log-variance rows learn): the means stay the start's."""
+        self._maps_held = False
+        for net, n_means in ((self.model.observation, self.model.obs_dim), (self.model.reward, 1)):
+            mask = torch.ones(net[-1].out_features)
+            mask[:n_means] = 0.0
+            net[-1].weight.register_hook(lambda g, m=mask[:, None]: g * m if self._maps_held else g)
+            net[-1].bias.register_hook(lambda g, m=mask: g * m if self._maps_held else g)
 
     def _params_finite(self) -> bool:
         """Whether every model and guide parameter is finite."""
