@@ -8,7 +8,6 @@ from delip_pyro.checkpoint import load_checkpoint
 from delip_pyro.cli import main as cli_main
 from delip_pyro.data import collect_random
 from delip_pyro.envs import DoorsPOMDP
-from delip_pyro.errors import TrainingError
 from delip_pyro.inference.guide import GuideConfig
 from delip_pyro.inference.init.grid_em import GridEMConfig, GridFit, LandmarkWarning
 from delip_pyro.inference.init.start import InitConfig, InitializationError, regress_maps, set_transition
@@ -102,12 +101,16 @@ def test_pretraining_without_rewards_starts_from_the_grid_fit(data, tmp_path):
     tr.run()
 
 
-def test_too_few_wall_sightings_give_one_clear_error(tmp_path):
+def test_named_landmarks_too_rarely_seen_leave_the_start_unanchored_and_say_so(tmp_path):
+    # the landmarks are named, but no episode places steps from both: the start runs unanchored
+    # (it used to stop with an error, and a sweep cell of 100 episodes with it)
     small = collect_random(6, seed=0, n_steps=5)
     named = GridEMConfig(iters=4, walls_at=3, freeze_moves=1, smooth_iters=2, landmarks=(0, 1))
-    with pytest.raises(TrainingError, match="grid-em start: too few steps are placed from both landmarks"):
-        _trainer(small, tmp_path / "m.pt", init=InitConfig(method="grid-em", episodes=20), grid=named)
-    assert not (tmp_path / "m.pt").exists()
+    with pytest.warns(LandmarkWarning, match=r"landmarks \[0, 1\] could not be placed \(too few steps are placed from both landmarks"):
+        tr = _trainer(small, tmp_path / "m.pt", grid=named)
+    report = tr.init_report
+    assert report["landmarks"] is None and report["landmark_distance"] is None
+    assert report["landmark_search"]["anchored"] is False and "too few steps" in report["landmark_search"]["reason"]
 
 
 def test_a_start_without_landmarks_falls_back_and_says_so(tmp_path):
@@ -123,11 +126,15 @@ def test_a_start_without_landmarks_falls_back_and_says_so(tmp_path):
 def test_delip_train_takes_the_start_on_the_command_line(tmp_path, capsys):
     small = collect_random(6, seed=0, n_steps=5)
     small.save(tmp_path / "d.npz")
-    rc = cli_main(["train", "--data", str(tmp_path / "d.npz"), "--seed", "0", "--out", str(tmp_path / "m.pt"), "--init-method", "grid-em",
-                   "--grid-iters", "2", "--grid-walls-at", "2", "--grid-landmarks", "0", "1", "--no-progress"])
-    assert rc == 2
-    err = capsys.readouterr().err
-    assert "too few steps are placed from both landmarks" in err and "Traceback" not in err
+    with pytest.warns(LandmarkWarning, match="could not be placed"):  # the grid options reach the start
+        rc = cli_main(["train", "--data", str(tmp_path / "d.npz"), "--seed", "0", "--out", str(tmp_path / "m.pt"), "--init-method", "grid-em",
+                       "--grid-iters", "2", "--grid-walls-at", "2", "--grid-landmarks", "0", "1", "--init-regress-steps", "200",
+                       "--init-guide-steps", "20", "--max-epochs", "1", "--no-progress"])
+    assert rc == 0 and (tmp_path / "m.pt").exists()
+    from delip_pyro.checkpoint import load_checkpoint
+
+    report = load_checkpoint(tmp_path / "m.pt")["init_report"]  # the checkpoint says how the start went
+    assert report["landmarks"] is None and report["landmark_search"]["anchored"] is False
     with pytest.raises(SystemExit):
         cli_main(["train", "--data", str(tmp_path / "d.npz"), "--seed", "0", "--out", str(tmp_path / "m.pt"), "--init-method", "magic"])
 

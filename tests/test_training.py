@@ -285,6 +285,8 @@ def test_a_falling_elbo_with_a_falling_likelihood_stops_and_keeps_the_last_good_
     tol = tr.config.divergence_tolerance
     tr.saved_exact = saved + tol / 2  # fell, by less than the tolerance: the held-out episodes' noise
     tr._check_divergence()
+    tr.saved_exact = None  # no checkpoint saved yet: nothing to fall back to, and no divergence
+    tr._check_divergence()
     tr.saved_exact = saved + 2 * tol
     with pytest.raises(DivergenceError):
         tr._check_divergence()

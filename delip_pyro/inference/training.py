@@ -741,8 +741,8 @@ class Trainer:
         if not n or self.falling_epochs < n or self.config.mode == "rewards-only":
             return
         exact = self._exact_heldout()
-        if exact is not None and self.saved_exact is not None and exact >= self.saved_exact - self.config.divergence_tolerance:
-            return
+        if exact is not None and (self.saved_exact is None or exact >= self.saved_exact - self.config.divergence_tolerance):
+            return  # no checkpoint to compare with (none saved yet), or the likelihood held
         change = "" if exact is None else f" while the model's exact held-out log-likelihood fell from {self.saved_exact:.3f} to {exact:.3f} nats per step"
         raise DivergenceError(
             f"training diverged: the held-out ELBO fell {self.falling_epochs} epochs in a row (to {self.history[-1]['heldout_elbo_per_step']:.3f}){change}; "
