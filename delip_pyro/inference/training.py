@@ -442,11 +442,10 @@ class Trainer:
         n, seed = self.config.reward_paths, self.seed + 7919 * self.paths_step
         obs, act, rew = data_tensors(self.eval_data, self.device, with_rewards=True)
         self.path_guide = PathGuide(posterior_paths(self.model, self.obs, self.act, n, seed=seed, rew=self.rew if with_rewards else None))
-        self._hold_out(posterior_paths(self.model, obs, act, n, seed=seed + 1, rew=rew if with_rewards else None))
+        self._hold_out(posterior_paths(self.model, obs, act, n, seed=seed + 1, rew=rew if with_rewards else None), obs, act, rew)
 
-    def _hold_out(self, paths: torch.Tensor) -> None:
-        """Keep ``paths [N, M, T, D]`` of the held-out episodes, with the scorer of each epoch."""
-        obs, act, rew = data_tensors(self.eval_data, self.device, with_rewards=True)
+    def _hold_out(self, paths: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor) -> None:
+        """Keep ``paths [N, M, T, D]`` of the held-out episodes ``obs``, ``act``, ``rew``, with the scorer of each epoch."""
         self.heldout_paths, self.path_score = paths, PathScore(self.model, paths, obs, act, rew)
 
     def _maybe_redraw_paths(self) -> None:
@@ -681,7 +680,7 @@ class Trainer:
         paths = ck.get("posterior_paths")
         if self.path_guide is not None and paths is not None:
             self.path_guide = PathGuide(paths["train"].to(self.device))
-            self._hold_out(paths["heldout"].to(self.device))
+            self._hold_out(paths["heldout"].to(self.device), *data_tensors(self.eval_data, self.device, with_rewards=True))
             self.paths_step = paths["step"]
         restore_rng_state(ck["rng"])
 

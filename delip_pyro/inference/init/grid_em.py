@@ -442,10 +442,16 @@ def _unanchored(config: GridEMConfig, search: dict | None, error: AnchorError, l
     (flat, no rebuild), with a :class:`LandmarkWarning` and a log line that say why."""
     message = (f"grid EM: the landmarks {list(config.landmarks)} could not be placed ({error}); the maps are not "
                f"anchored (no rebuild), and such a fit often misses doors")
-    warnings.warn(message, LandmarkWarning, stacklevel=3)
+    return _flat(config, message, log), {**(search or {}), "anchored": False, "reason": str(error)}
+
+
+def _flat(config: GridEMConfig, message: str, log) -> GridEMConfig:
+    """The unanchored settings (flat start, no rebuild) of a fit that cannot use its landmarks,
+    with ``message`` said as a :class:`LandmarkWarning` and in the log."""
+    warnings.warn(message, LandmarkWarning, stacklevel=4)
     if log:
         log(message)
-    return replace(config, start="flat", walls_at=0), {**(search or {}), "anchored": False, "reason": str(error)}
+    return replace(config, start="flat", walls_at=0)
 
 
 def _choose_landmarks(obs, act, config: GridEMConfig, n_actions: int, log) -> tuple[GridEMConfig, dict | None]:
@@ -463,10 +469,7 @@ def _choose_landmarks(obs, act, config: GridEMConfig, n_actions: int, log) -> tu
         message = (f"grid EM: no landmarks found in the data ({search['reason']}); the maps are not anchored "
                    f"(flat start, no rebuild), and such a fit often misses doors; name two landmark signals "
                    f"with --grid-landmarks to anchor it")
-        warnings.warn(message, LandmarkWarning, stacklevel=3)
-        if log:
-            log(message)
-        return replace(config, start="flat", walls_at=0), {"source": "none found", **search}
+        return _flat(config, message, log), {"source": "none found", **search}
     if log:
         log(f"grid EM: landmarks {list(found)} found in the data (persistence per action "
             f"{[search['persistence'][k] for k in found]}, no-move actions {search['no_move_actions']})")
