@@ -20,7 +20,7 @@ from typing import Callable, Literal
 import torch
 
 from ...envs import N_ACTIONS
-from .grid_hmm import move_matrices, resolvable_scale, smooth
+from .grid_hmm import gaussian_emissions, move_matrices, resolvable_scale, smooth
 
 
 class GridEMError(ValueError):
@@ -119,19 +119,10 @@ class GridEMConfig:
 def emission_log_density(obs, act, rew, o_map, r_map, sd: float) -> torch.Tensor:
     """``log p(o_t, r_t | s_t = cell)`` ``[B, T, G]`` for ``obs [B, T, K]``, per-cell signal means
     ``o_map [G, K]`` and reward means ``r_map [G, A]`` (``rew=None``: observations only), every
-    standard deviation ``sd``. Expanded as a matrix product: a [B, T, G, K] array is the slow part."""
-    K = obs.shape[-1]
-    # sum_k (o_k - m_gk)^2 (+ (r - m_ga)^2) as one matrix product: [B, T, G, K] arrays are the slow part
-    feats, weights, n = [obs], [-2 * o_map], K
-    sq = (obs**2).sum(-1, keepdim=True) + (o_map**2).sum(-1)
-    if rew is not None:
-        onehot = torch.nn.functional.one_hot(act, r_map.shape[1]).to(obs.dtype)
-        feats += [onehot * rew[..., None], onehot]
-        weights += [-2 * r_map, r_map**2]
-        sq = sq + rew[..., None] ** 2
-        n += 1
-    sq = sq + torch.cat(feats, -1) @ torch.cat(weights, -1).T
-    return -0.5 * sq / sd**2 - n * (math.log(sd) + 0.5 * math.log(2 * math.pi))
+    standard deviation ``sd``: :func:`~.grid_hmm.gaussian_emissions` with one scale."""
+    r_loc = None if rew is None else r_map.T
+    r_scale = None if rew is None else torch.full_like(r_loc, sd)
+    return gaussian_emissions(obs, act, rew, o_map, torch.full_like(o_map, sd), r_loc, r_scale)
 
 
 def m_step(gamma, obs, act, rew, prior_o, prior_r, n_actions: int, pseudo: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor | None]:

@@ -49,15 +49,26 @@ def model_on_grid(model, grid: torch.Tensor, obs: torch.Tensor, act: torch.Tenso
     loc = torch.stack([m[0][:, 0] for m in moves]).to(grid.dtype)  # [A, G]
     P = gaussian_moves(grid, loc, resolvable_scale(grid, torch.stack([m[1][:, 0] for m in moves]).to(grid.dtype)))
     o_loc, o_scale = (v.to(grid.dtype) for v in model.observation_params(g))
-    log_e = _gaussian_terms(obs.to(grid.dtype)) @ _gaussian_weights(o_loc.T, o_scale.T)
+    r_loc = r_scale = None
     if rew is not None:
         r_loc, r_scale = model.reward_params(g.repeat(A, 1), torch.arange(A).repeat_interleave(G))
         r_loc, r_scale = r_loc.view(A, G).to(grid.dtype), r_scale.view(A, G).to(grid.dtype)
-        # each step reads its own action's row: the action's one-hot spreads the terms over A blocks
-        one_hot = torch.nn.functional.one_hot(act, A).to(grid.dtype)
-        terms = (_gaussian_terms(rew.to(grid.dtype)[..., None])[..., :, None] * one_hot[..., None, :]).flatten(-2)
-        log_e = log_e + terms @ _gaussian_weights(r_loc, r_scale)  # rows (term, action), as terms' columns
+    log_e = gaussian_emissions(obs.to(grid.dtype), act, None if rew is None else rew.to(grid.dtype), o_loc, o_scale, r_loc, r_scale)
     return log_p0, P, log_e
+
+
+def gaussian_emissions(obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor | None, o_loc: torch.Tensor, o_scale: torch.Tensor,
+                       r_loc: torch.Tensor | None = None, r_scale: torch.Tensor | None = None) -> torch.Tensor:
+    """``log p(o_t, r_t | s_t = cell)`` ``[B, T, G]`` for ``obs [B, T, K]``, ``act [B, T]``, ``rew [B, T]``
+    or None, per-cell observation Gaussians ``o_loc, o_scale [G, K]`` and reward Gaussians per action
+    ``r_loc, r_scale [A, G]`` (each step reads its own action's row)."""
+    log_e = _gaussian_terms(obs) @ _gaussian_weights(o_loc.T, o_scale.T)
+    if rew is not None:
+        # the action's one-hot spreads each step's reward terms over A blocks, one per action
+        one_hot = torch.nn.functional.one_hot(act, r_loc.shape[0]).to(obs.dtype)
+        terms = (_gaussian_terms(rew[..., None])[..., :, None] * one_hot[..., None, :]).flatten(-2)
+        log_e = log_e + terms @ _gaussian_weights(r_loc, r_scale)  # rows (term, action), as terms' columns
+    return log_e
 
 
 def _gaussian_terms(x: torch.Tensor) -> torch.Tensor:
