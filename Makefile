@@ -19,8 +19,9 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
+# one worker per core, each taking whole test files (their module fixtures are built once)
 test: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" -n auto --dist loadfile
 
 # the slow checks also exercise the optional extras (pomdp-py for the planner benchmark, Ray)
 # and the research probes (research/tests)
