@@ -58,6 +58,10 @@ VARIANTS = {
     # while their variances, the transition and the guide learn; then joint
     "maps_held": {"hold_maps_epochs": 1000},
     "maps_held3": {"hold_maps_epochs": 3},
+    # every step size ramped linearly from 1/n of its value to all of it over the first n SVI steps
+    # (an epoch is 72): does joint SVI keep the doors if its first steps are small?
+    "warm72": {"warmup_steps": 72},
+    "warm216": {"warmup_steps": 216},
 }
 
 
@@ -87,6 +91,33 @@ class _ModelDecayTrainer(Trainer):
         c = self.config
         args = {"lr": self.schedule.lr, "betas": (c.beta1, c.beta2), "weight_decay": c.weight_decay, "clip_norm": c.clip_norm}
         return ClippedAdam(lambda name: dict(args, lrd=1.0 if name.startswith("delip_guide") else self.model_lr_decay))
+
+
+class _WarmupTrainer(Trainer):
+    """delip train's Trainer whose step sizes ramp up linearly over its first ``warmup_steps`` steps."""
+
+    warmup_steps = 1
+
+    def _svi_step(self, idx, ann, temper):
+        loss = super()._svi_step(idx, ann, temper)
+        w = min(1.0, (self.step + 1) / self.warmup_steps)  # the next step's share of the step size
+        for opt in self.optim.optim_objs.values():
+            for group in opt.param_groups:
+                group["lr"] = group.setdefault("full_lr", group["lr"] / min(1.0, self.step / self.warmup_steps)) * w
+        return loss
+
+    def _make_optim(self):
+        optim = super()._make_optim()
+        # the first step at 1/n of the step size (a resumed run's saved step sizes replace it)
+        optim.pt_optim_args = _scaled(optim.pt_optim_args, 1 / self.warmup_steps)
+        return optim
+
+
+def _scaled(args, factor):
+    """Pyro optimiser arguments (a dict, or a function of the parameter's name) with ``lr`` times ``factor``."""
+    if callable(args):
+        return lambda name: _scaled(args(name), factor)
+    return dict(args, lr=args["lr"] * factor)
 
 
 def judge(ck: Path, held, seed: int) -> dict:
@@ -130,6 +161,8 @@ def main(argv=None) -> int:
         trainer = Trainer
         if "model_lr_decay" in train:
             trainer = type("T", (_ModelDecayTrainer,), {"model_lr_decay": train.pop("model_lr_decay")})
+        if "warmup_steps" in train:
+            trainer = type("T", (_WarmupTrainer,), {"warmup_steps": train.pop("warmup_steps")})
         if "exact_guide_weight" in train:
             trainer = type("T", (_ExactGuideTermTrainer,), {"exact_guide_weight": train.pop("exact_guide_weight")})
         for epoch in range(1, args.epochs + 1):

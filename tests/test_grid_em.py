@@ -108,6 +108,22 @@ def test_wall_anchored_maps_follow_mirrored_moves(walls_data):
     assert float(grid[o_map[:, 0].argmax()]) > 10 and float(grid[o_map[:, 1].argmax()]) < -10
 
 
+def test_wall_anchored_maps_place_a_shrunken_world(walls_data):
+    # EM can settle on moves of a tenth of a step: the frames span 3 units, under the search's 8;
+    # the search in units of the longest step finds the distance, in EM's own units
+    obs, act, rew = _tensors(walls_data)
+    config = GridEMConfig()
+    grid = config.grid()
+    full = wall_anchored_maps(obs, act, rew, (-1.0, 1.0, 0.0), grid, obs.reshape(-1, 3).mean(0), rew.mean(), config)[2]
+    _, _, distance = wall_anchored_maps(obs, act, rew, (-0.1, 0.1, 0.0), grid, obs.reshape(-1, 3).mean(0), rew.mean(), config)
+    assert distance == pytest.approx(0.1 * full)
+    fit = fit_grid_em(obs, act, rew, _log_p0(grid), replace(config, iters=1, walls_at=1, learn_moves=False, smooth_start=0.0, landmarks=(0, 1)),
+                      moves=(-0.1, 0.1, 0.0))
+    assert fit.landmarks == (0, 1) and fit.moves[1] == pytest.approx(30 / full)  # rescaled to put the walls 30 apart
+    centres = on_centres(fit.grid.numpy(), fit.o_map[:, 2].numpy())
+    assert np.allclose(sorted(centres), [fit.moves[1] * d for d in sorted(walls_data.env_config.doors)], atol=1.5)
+
+
 def test_the_rebuild_sets_the_latents_scale_so_the_world_fits_the_grid(walls_data):
     # moves of 1.5 a step would put the walls (30 apart) 45 apart, past the grid's edges at +-20;
     # the rebuild scales them so that the landmarks sit landmark_span of the grid's width apart

@@ -267,27 +267,14 @@ def wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config: Gri
     placed_left = frames[0][0][frames[0][1]]
     orient = 1.0 if placed_left.numel() == 0 or float(placed_left.mean()) >= 0 else -1.0
     frames = [(orient * off, mask) for off, mask in frames]
-    bw = config.anchor_bin
-    edges = torch.arange(-45.0, 45.0 + 1e-9, bw, dtype=grid.dtype)
-
-    def binned(offset, mask):  # per-bin sums of every signal and counts
-        i = torch.bucketize(offset[mask], edges).clamp(1, len(edges) - 1) - 1
-        sums = torch.zeros(len(edges) - 1, obs.shape[-1], dtype=grid.dtype).index_add_(0, i, obs[mask])
-        return sums, torch.bincount(i, minlength=len(edges) - 1).to(grid.dtype)
-
-    # every signal: under a wrong distance one landmark's region falls inside the other's frame
-    sig_l, n_l = binned(*frames[0])
-    sig_r, n_r = binned(*frames[1])
-    best, best_w = -float("inf"), distance
-    for shift in range(int(8 / bw), int(60 / bw)) if distance is None else ():  # right frame = left frame + shift bins
-        a, b = slice(shift, None), slice(None, len(edges) - 1 - shift)
-        w = torch.minimum(n_l[a], n_r[b])
-        if w.sum() < config.min_anchor_overlap:
-            continue
-        diff = ((sig_l[a] / n_l[a, None].clamp_min(1) - sig_r[b] / n_r[b, None].clamp_min(1)) ** 2).sum(-1)
-        score = -float((w * diff).sum() / w.sum())
-        if score > best:
-            best, best_w = score, shift * bw
+    best_w = distance if distance is not None else _landmark_distance(obs, frames, config)
+    if best_w is None:
+        # EM can settle on a shrunken world (moves of 0.05-0.2 at 90 episodes), whose frames are too
+        # short for the search's 8-60 units: search again in units of the longest step
+        unit = max(abs(m) for m in moves)
+        if 0 < unit < 0.5:
+            found = _landmark_distance(obs, [(off / unit, mask) for off, mask in frames], config)
+            best_w = None if found is None else found * unit
     if best_w is None:
         n_both = int((frames[0][1].any(1) & frames[1][1].any(1)).sum())
         raise AnchorError(
@@ -299,7 +286,7 @@ def wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config: Gri
     pos = torch.where(frames[1][1] & torch.isnan(pos), best_w / 2 + frames[1][0], pos)
     placed = ~torch.isnan(pos)
     cell = ((orient * pos[placed] - grid[0]) / (grid[1] - grid[0])).round().long().clamp(0, len(grid) - 1)
-    G = len(grid)
+    G, bw = len(grid), config.anchor_bin
     # sums and counts per cell, spread over a bin's width: positions dead-reckoned from one
     # landmark share one fraction of a cell, and would leave every other cell empty
     n = blur(grid, torch.bincount(cell, minlength=G).to(grid.dtype)[:, None], bw)
@@ -311,6 +298,34 @@ def wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config: Gri
         na = blur(grid, torch.zeros(G, n_actions, dtype=grid.dtype).index_add_(0, cell, onehot), bw)
         r_map = (r_sums + prior_r) / (na + 1)
     return o_map, r_map, best_w
+
+
+def _landmark_distance(obs, frames, config: GridEMConfig) -> float | None:
+    """The shift between the two landmark frames (``(offset [B, T], mask [B, T])`` each) under which
+    every signal agrees best, searched over 8-60 units in bins of ``anchor_bin``; None where no shift
+    has ``min_anchor_overlap`` steps placed from both."""
+    bw = config.anchor_bin
+    edges = torch.arange(-45.0, 45.0 + 1e-9, bw, dtype=obs.dtype)
+
+    def binned(offset, mask):  # per-bin sums of every signal and counts
+        i = torch.bucketize(offset[mask], edges).clamp(1, len(edges) - 1) - 1
+        sums = torch.zeros(len(edges) - 1, obs.shape[-1], dtype=obs.dtype).index_add_(0, i, obs[mask])
+        return sums, torch.bincount(i, minlength=len(edges) - 1).to(obs.dtype)
+
+    # every signal: under a wrong distance one landmark's region falls inside the other's frame
+    sig_l, n_l = binned(*frames[0])
+    sig_r, n_r = binned(*frames[1])
+    best, best_w = -float("inf"), None
+    for shift in range(int(8 / bw), int(60 / bw)):  # right frame = left frame + shift bins
+        a, b = slice(shift, None), slice(None, len(edges) - 1 - shift)
+        w = torch.minimum(n_l[a], n_r[b])
+        if w.sum() < config.min_anchor_overlap:
+            continue
+        diff = ((sig_l[a] / n_l[a, None].clamp_min(1) - sig_r[b] / n_r[b, None].clamp_min(1)) ** 2).sum(-1)
+        score = -float((w * diff).sum() / w.sum())
+        if score > best:
+            best, best_w = score, shift * bw
+    return best_w
 
 
 def _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config: GridEMConfig):
