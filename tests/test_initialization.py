@@ -131,8 +131,6 @@ def test_delip_train_takes_the_start_on_the_command_line(tmp_path, capsys):
                        "--grid-iters", "2", "--grid-walls-at", "2", "--grid-landmarks", "0", "1", "--init-regress-steps", "200",
                        "--init-guide-steps", "20", "--max-epochs", "1", "--no-progress"])
     assert rc == 0 and (tmp_path / "m.pt").exists()
-    from delip_pyro.checkpoint import load_checkpoint
-
     report = load_checkpoint(tmp_path / "m.pt")["init_report"]  # the checkpoint says how the start went
     assert report["landmarks"] is None and report["landmark_search"]["anchored"] is False
     with pytest.raises(SystemExit):
