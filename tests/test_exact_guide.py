@@ -10,6 +10,7 @@ from delip_pyro.diagnostics.alignment import align
 from delip_pyro.inference.guide import DelipGuide, GuideConfig
 from delip_pyro.inference.init.exact_guide import GridPosterior, exact_log_likelihood, fit_guide_to_posterior, latent_grid
 from delip_pyro.inference.init.grid_hmm import backward_messages, forward, model_on_grid, move_matrices, sample_path_sets, sample_paths, smooth
+from delip_pyro.inference.loading import build
 from delip_pyro.inference.model import DelipModel, ModelConfig
 from delip_pyro.testing import fit_reference_model
 
@@ -149,3 +150,42 @@ def test_the_pyro_guide_scores_its_draws_as_log_prob_does():
     tr.compute_log_prob()
     from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
     assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-4)
+
+
+def test_the_models_move_makes_the_guide_step_the_models_transition_times_the_message():
+    """move="model": with a vague message the step is the model's own transition, and the Pyro guide,
+    ``log_prob`` and ``sample_states`` agree; an unbound guide says what it needs."""
+    from pyro import poutine
+
+    torch.manual_seed(2)
+    model, guide = build(ModelConfig(latent_dim=1), GuideConfig(combiner="smoother", move="model"))
+    with torch.no_grad():
+        guide.out_message.weight.zero_(), guide.out_message.bias[-4:].fill_(guide.model_config.max_log_var + 4)
+    s_prev, a_prev = torch.tensor([[1.0], [-2.0]]), torch.tensor([0, 2])
+    d = guide.step_distribution(torch.zeros(2, guide.config.combiner_hidden), s_prev, prev_action=a_prev)
+    loc, scale = model.transition_params(s_prev, a_prev)
+    assert torch.allclose(d.mean, loc, atol=1e-3)
+    assert torch.allclose(d.variance, scale**2, rtol=1e-2)
+    obs, act, rew = torch.rand(3, 9, 3), torch.randint(0, 3, (3, 9)), torch.rand(3, 9)
+    tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
+    tr.compute_log_prob()
+    from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-4)
+    assert guide.sample_states(obs, act, rew).shape == (3, 9, 1)
+    unbound = DelipGuide(1, GuideConfig(combiner="smoother", move="model"))
+    with pytest.raises(RuntimeError, match="bind_model"):
+        unbound.log_prob(torch.zeros(3, 9, 1), obs, act, rew)
+    with pytest.raises(ValueError, match="smoother"):
+        GuideConfig(combiner="residual", move="model")
+
+
+def test_the_models_move_is_read_not_trained_by_the_guide():
+    """move="model": the guide's loss leaves no gradient on the model's transition, but its draws stay
+    reparameterised through the previous state."""
+    torch.manual_seed(3)
+    model, guide = build(ModelConfig(latent_dim=1), GuideConfig(combiner="smoother", move="model"))
+    obs, act, rew = torch.rand(2, 6, 3), torch.randint(0, 3, (2, 6)), torch.rand(2, 6)
+    states = torch.randn(2, 6, 1, requires_grad=True)
+    guide.log_prob(states, obs, act, rew).sum().backward()
+    assert all(p.grad is None for p in model.parameters())
+    assert states.grad is not None and states.grad[:, :-1].abs().sum() > 0

@@ -365,3 +365,21 @@ def test_the_guide_can_learn_at_its_own_step_size(data, tmp_path):
     assert "lr 0.001, the guide's 0.01" in tr.schedule.describe()
     with pytest.raises(ValueError, match="guide_lr must be > 0"):
         TrainConfig(guide_lr=0.0)
+
+
+def test_a_guide_on_the_models_move_trains_and_resumes(data, tmp_path):
+    """--guide-move model: SVI improves the ELBO with the transition learning (through the model's own
+    sites), and the checkpoint reloads with the guide bound to its model; old checkpoints keep their move."""
+    cfg = TrainConfig(**SMALL, max_epochs=4, lr=3e-3, freeze_transition_epochs=0)
+    tr = Trainer(data, tmp_path / "m.pt", seed=4, model_config=ModelConfig(hidden_dim=32), guide_config=GuideConfig(combiner_hidden=16, move="model"),
+                 config=cfg, progress=False, init_config=RANDOM)
+    offset = tr.model.transition.offset.detach().clone()
+    before = evaluate_elbo(tr.model, tr.guide, tr.train_data, seed=0)
+    tr.run()
+    assert evaluate_elbo(tr.model, tr.guide, tr.train_data, seed=0) > before
+    assert not torch.equal(offset, tr.model.transition.offset)
+    model, guide, ck = load_model_and_guide(tmp_path / "m.pt")
+    assert guide.config.move == "model" and guide._move_model is model
+    assert evaluate_elbo(model, guide, tr.heldout_data, seed=3) == evaluate_elbo(tr.model, tr.guide, tr.heldout_data, seed=3)
+    old = {k: v for k, v in ck["guide_config"].items() if k != "move"}
+    assert GuideConfig.from_saved(old).move == "learned"

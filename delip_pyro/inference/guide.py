@@ -43,17 +43,30 @@ class GuideConfig:
     init_log_var: float = -3.0
     # smoother: the move times a learned backward message (docs/findings.md#does-the-guide-localise)
     combiner: Literal["residual", "full", "smoother"] = "smoother"
+    # the smoother's move: its own head ("learned"), or the model's prior and transition ("model"),
+    # which makes q's step the exact conditional's form, move times message, whatever the model learns
+    move: Literal["learned", "model"] = "learned"
     init_start_spread: float = 5.0  # q(s_1)'s initial components sit at -spread..spread (the prior's scale)
 
     def __post_init__(self) -> None:
         if self.combiner not in ("residual", "full", "smoother"):
             raise ValueError(f"combiner must be 'residual', 'full' or 'smoother', got {self.combiner!r}")
+        if self.move not in ("learned", "model"):
+            raise ValueError(f"move must be 'learned' or 'model', got {self.move!r}")
+        if self.move == "model" and self.combiner != "smoother":
+            raise ValueError(f"move 'model' needs the smoother combiner, got combiner {self.combiner!r}")
         for name in ("rnn_hidden", "combiner_hidden", "n_components"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_saved(cls, d: dict) -> "GuideConfig":
+        """The configuration a checkpoint was trained with; fields it predates keep the behaviour of
+        its time (the guide's own move), not today's defaults."""
+        return cls(**{"move": "learned", **d})
 
 
 class DelipGuide(nn.Module):
@@ -78,6 +91,26 @@ class DelipGuide(nn.Module):
         else:
             self._mixture_heads(H, K, D)
         self.register_buffer("clamp_on", torch.tensor(0.0))
+        self._move_model = None
+
+    def bind_model(self, model) -> None:
+        """The model whose prior and transition are the smoother's move (``move="model"``); held as a
+        reference, not a submodule, so its parameters stay the model's in Pyro's param store."""
+        object.__setattr__(self, "_move_model", model)
+
+    def _model_move(self, s_prev: torch.Tensor, prev_action: torch.Tensor | None, start: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """``move="model"``: ``(loc, scale)`` of ``p(s_1)`` or ``p(s_t | s_{t-1}, a_{t-1})``, shaped like
+        ``s_prev``. The model's parameters are read, not trained, through the guide (its own objective
+        trains them), so a guide-only fit leaves no gradient on them."""
+        if self._move_model is None:
+            raise RuntimeError("this guide's move is the model's (move='model'): call bind_model(model) first")
+        if start:
+            loc, scale = self._move_model.prior_params()
+            return loc.detach().expand_as(s_prev), scale.detach().expand_as(s_prev)
+        model = self._move_model
+        held = {name: p.detach() for name, p in model.transition.named_parameters()}
+        loc, log_var = torch.func.functional_call(model.transition, held, (s_prev, prev_action))
+        return loc, model.scale_from_log_var(log_var, "transition")
 
     def _mixture_heads(self, H: int, K: int, D: int) -> None:
         """The residual and full combiners' heads: a K-component mixture of steps, and its own for ``q(s_1)``."""
@@ -139,11 +172,12 @@ class DelipGuide(nn.Module):
         scales = clamped_scale(out[..., K + K * D :].reshape(lead + (K, D)), self.clamp_on, self.model_config, transition=not start)
         return delta, scales, out[..., :K]
 
-    def step_distribution(self, pre_t: torch.Tensor, s_prev: torch.Tensor, start: bool = False) -> MixtureOfDiagNormals:
+    def step_distribution(self, pre_t: torch.Tensor, s_prev: torch.Tensor, start: bool = False,
+                          prev_action: torch.Tensor | None = None) -> MixtureOfDiagNormals:
         """``q(s_t | ...)`` from the step's pre-activation ``[B, H]`` and ``s_{t-1} [B, D]`` (``s_0`` and
-        ``start=True`` at ``t = 1``)."""
+        ``start=True`` at ``t = 1``); ``prev_action [B]``: ``a_{t-1}``, which the model's move needs."""
         if self.config.combiner == "smoother":
-            return self._smoother_step(torch.tanh(pre_t), s_prev, start)
+            return self._smoother_step(torch.tanh(pre_t), s_prev, start, prev_action=prev_action)
         if self.config.combiner == "full":
             pre_t = pre_t + self.in_state(s_prev)
         delta, scales, logits = self._mixture_params(torch.tanh(pre_t), start=start)
@@ -167,13 +201,17 @@ class DelipGuide(nn.Module):
         sigma = clamped_scale(move[..., D:], self.clamp_on, self.model_config, transition=True)
         return move[..., :D], sigma, self.message(hid)
 
-    def _smoother_step(self, hid: torch.Tensor, s_prev: torch.Tensor, start: bool, parts: tuple | None = None) -> MixtureOfDiagNormals:
-        """``q(s_t | s_{t-1})`` as the move ``N(s_{t-1} + delta, sigma)`` (``N(s_0, sigma_0)`` at ``t = 1``)
-        times the backward message: per component the precision-weighted product, weighted by how
-        well the move agrees with it. The exact conditional has this form for a Gaussian message.
-        ``parts``: :meth:`_smoother_parts` of ``hid``, if already computed."""
+    def _smoother_step(self, hid: torch.Tensor, s_prev: torch.Tensor, start: bool, parts: tuple | None = None,
+                       prev_action: torch.Tensor | None = None) -> MixtureOfDiagNormals:
+        """``q(s_t | s_{t-1})`` as the move ``N(s_{t-1} + delta, sigma)`` (``N(s_0, sigma_0)`` at ``t = 1``;
+        with ``move="model"`` the model's transition and prior) times the backward message: per
+        component the precision-weighted product, weighted by how well the move agrees with it. The
+        exact conditional has this form for a Gaussian message. ``parts``: :meth:`_smoother_parts` of
+        ``hid``, if already computed."""
         delta, sigma, (logits, m, v) = parts if parts is not None else self._smoother_parts(hid)
-        if start:
+        if self.config.move == "model":
+            pred, sigma = self._model_move(s_prev, prev_action, start)
+        elif start:
             pred = self.s0.expand_as(s_prev)
             sigma = torch.exp(self.start_log_scale).expand_as(s_prev)
         else:
@@ -241,8 +279,9 @@ class DelipGuide(nn.Module):
                 delta, sigma, (logits, m, v) = self._smoother_parts(hid)
                 for t in pyro.markov(range(T)):
                     parts = (delta[:, t], sigma[:, t], (logits[:, t], m[:, t], v[:, t]))
+                    a_prev = actions[:, t - 1] if t > 0 else None
                     with poutine.scale(scale=annealing):
-                        s = pyro.sample(f"s_{t + 1}", self._smoother_step(hid[:, t], s, t == 0, parts))
+                        s = pyro.sample(f"s_{t + 1}", self._smoother_step(hid[:, t], s, t == 0, parts, prev_action=a_prev))
                     states.append(s)
             else:
                 for t in pyro.markov(range(T)):
@@ -261,7 +300,8 @@ class DelipGuide(nn.Module):
             return self._increments(pre).log_prob(states - prev).sum(-1)
         if self.config.combiner == "smoother":  # every step at once: the previous states are given
             first = self.step_distribution(pre[:, 0], prev[:, 0], start=True).log_prob(states[:, 0])
-            return first + self.step_distribution(pre[:, 1:], prev[:, 1:]).log_prob(states[:, 1:]).sum(-1)
+            rest = self.step_distribution(pre[:, 1:], prev[:, 1:], prev_action=actions[:, :-1])
+            return first + rest.log_prob(states[:, 1:]).sum(-1)
         return sum(self.step_distribution(pre[:, t], prev[:, t], start=t == 0).log_prob(states[:, t]) for t in range(T))
 
     @torch.no_grad()
@@ -275,7 +315,7 @@ class DelipGuide(nn.Module):
         s = self.s0.expand(B, -1)
         states = []
         for t in range(T):
-            d = self.step_distribution(pre[:, t], s, start=t == 0)
+            d = self.step_distribution(pre[:, t], s, start=t == 0, prev_action=actions[:, t - 1] if t > 0 else None)
             s = d.mean if mean else d.sample()
             states.append(s)
         return torch.stack(states, dim=1)

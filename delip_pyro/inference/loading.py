@@ -20,6 +20,7 @@ def build(model_config: ModelConfig, guide_config):
 
     model = DelipModel(model_config)
     guide = DelipGuide(model_config.latent_dim, guide_config, model_config)
+    guide.bind_model(model)  # used only by a guide whose move is the model's
     return model, guide
 
 
@@ -40,7 +41,7 @@ def load_model_and_guide(path: str | os.PathLike, device="cpu") -> tuple:
 
     ck = load_checkpoint(path, CHECKPOINT_KIND)
     try:
-        model, guide = build(ModelConfig.from_saved(ck["model_config"]), GuideConfig(**ck["guide_config"]))
+        model, guide = build(ModelConfig.from_saved(ck["model_config"]), GuideConfig.from_saved(ck["guide_config"]))
         model.load_state_dict(ck["model_state"])
         guide.load_state_dict(ck["guide_state"])
     except (KeyError, TypeError, RuntimeError) as e:

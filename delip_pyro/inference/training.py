@@ -365,12 +365,12 @@ class Trainer:
             if resumed["seed"] != self.seed:
                 raise TrainingError(f"{self.out}: was trained with seed {resumed['seed']}, not {self.seed}")
             model_config = ModelConfig.from_saved(resumed["model_config"])
-            guide_config = GuideConfig(**resumed["guide_config"])
+            guide_config = GuideConfig.from_saved(resumed["guide_config"])
             self.pretrained_path = resumed.get("pretrained")
             init_config, grid_config = self._saved_start(resumed)
         elif pre is not None:
             model_config = ModelConfig.from_saved(pre["model_config"])
-            guide_config = GuideConfig(**pre["guide_config"])
+            guide_config = GuideConfig.from_saved(pre["guide_config"])
             self.pretrained_path = str(pretrained)
         else:
             model_config = replace(model_config or ModelConfig(), obs_dim=data.obs_dim, n_actions=data.n_actions)
