@@ -85,18 +85,19 @@ def test_grid_emissions_are_the_gaussian_log_densities():
 
 def test_smoother_combiner_scores_all_steps_at_once_as_step_by_step():
     torch.manual_seed(0)
-    guide = DelipGuide(2, GuideConfig(combiner="smoother"))
+    _, guide = build(ModelConfig(latent_dim=2), GuideConfig(combiner="smoother"))
     obs, act, rew = torch.rand(4, 12, 3), torch.randint(0, 3, (4, 12)), torch.rand(4, 12)
     states = guide.sample_states(obs, act, rew)
     pre = guide._pre_activations(obs, act, rew)
     prev = torch.cat([guide.s0.expand(4, 1, -1), states[:, :-1]], 1)
-    stepwise = sum(guide.step_distribution(pre[:, t], prev[:, t], start=t == 0).log_prob(states[:, t]) for t in range(12))
+    stepwise = sum(guide.step_distribution(pre[:, t], prev[:, t], start=t == 0, prev_action=act[:, t - 1] if t else None).log_prob(states[:, t])
+                   for t in range(12))
     assert torch.allclose(guide.log_prob(states, obs, act, rew), stepwise, atol=1e-4)
 
 
 def test_smoother_step_is_the_product_of_move_and_message():
     """One component: N(pred, s) times N(m, v) is N((v pred + s^2 m) / (s^2 + v), s^2 v / (s^2 + v))."""
-    guide = DelipGuide(1, GuideConfig(combiner="smoother", n_components=1))
+    guide = DelipGuide(1, GuideConfig(combiner="smoother", n_components=1, move="learned"))
     with torch.no_grad():
         guide.out_move.weight.zero_(), guide.out_message.weight.zero_()
         guide.out_move.bias.copy_(torch.tensor([0.5, math.log(0.04)]))  # delta 0.5, sigma 0.2
@@ -128,6 +129,7 @@ def test_exact_start_makes_the_guide_localise_on_a_known_model():
     fit_reference_model(model, data, steps=400)
     obs, act, rew = data_tensors(data)
     guide = DelipGuide(1, GuideConfig(combiner="smoother"), model.config)
+    guide.bind_model(model)
     posterior = GridPosterior(model, obs, act, rew, points=161)
     exact = exact_log_likelihood(model, obs[:50], act[:50], rew[:50], points=161)
     held = collect_random(100, seed=1)
@@ -144,7 +146,7 @@ def test_the_pyro_guide_scores_its_draws_as_log_prob_does():
     from pyro import poutine
 
     torch.manual_seed(1)
-    guide = DelipGuide(1, GuideConfig(combiner="smoother"))
+    _, guide = build(ModelConfig(latent_dim=1), GuideConfig(combiner="smoother"))
     obs, act, rew = torch.rand(3, 9, 3), torch.randint(0, 3, (3, 9)), torch.rand(3, 9)
     tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
     tr.compute_log_prob()

@@ -53,6 +53,7 @@ def test_a_2d_model_is_judged_by_the_smoother(known_good):
     model, held, exact, ll = known_good
     big = embed_in_first_coordinate(model, 2)
     guide = DelipGuide(2, GuideConfig(combiner_hidden=16), big.config)  # untrained
+    guide.bind_model(big)
     r = evaluate_model(big, guide, held, DiagnosticConfig(k_steps=(1,), iwae_particles=16, smoother_particles=512), seed=0)
     assert r["heldout_log_likelihood_per_step"] is None and r["elbo_gap_per_step"] is None and r["iwae_gap_per_step"] is None
     sm = r["smoother"]
