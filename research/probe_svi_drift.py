@@ -62,6 +62,15 @@ VARIANTS = {
     # (an epoch is 72): does joint SVI keep the doors if its first steps are small?
     "warm72": {"warmup_steps": 72},
     "warm216": {"warmup_steps": 216},
+    # the guide's step is the model's own transition times its message (GuideConfig.move "model")
+    "model_move": {"guide": {"move": "model"}},
+    # the observation and reward nets' means (hidden layers and the last layers' mean rows) take
+    # steps this many times smaller than every other parameter's
+    "means_step0.1": {"means_step": 0.1},
+    "means_step0.3": {"means_step": 0.3},
+    # the bounded transition's box moved from the grid's edges (+-20) to +-16, just beyond the wall
+    # signals' edges (+-14.8 on the saved starts; the best held-out likelihood of a scan)
+    "box16": {"box": 16.0},
 }
 
 
@@ -113,6 +122,32 @@ class _WarmupTrainer(Trainer):
         return optim
 
 
+class _SlowMeansTrainer(Trainer):
+    """delip train's Trainer whose observation and reward means move ``means_step`` times as far per step."""
+
+    means_step = 1.0
+
+    def _mean_parts(self):
+        """``(tensor, row mask or None)`` of every parameter that sets the two nets' means."""
+        for net, n_means in ((self.model.observation, self.model.obs_dim), (self.model.reward, 1)):
+            for i, layer in enumerate(m for m in net if isinstance(m, torch.nn.Linear)):
+                last = i == 2
+                for p in (layer.weight, layer.bias):
+                    yield p, (torch.arange(p.shape[0]) < n_means) if last else None
+
+    def _svi_step(self, idx, ann, temper):
+        before = [p.detach().clone() for p, _ in self._mean_parts()]
+        loss = super()._svi_step(idx, ann, temper)
+        with torch.no_grad():
+            for (p, rows), old in zip(self._mean_parts(), before):
+                moved = old + self.means_step * (p - old)
+                if rows is None:
+                    p.copy_(moved)
+                else:
+                    p[rows] = moved[rows]
+        return loss
+
+
 def _scaled(args, factor):
     """Pyro optimiser arguments (a dict, or a function of the parameter's name) with ``lr`` times ``factor``."""
     if callable(args):
@@ -154,15 +189,24 @@ def main(argv=None) -> int:
         ck = out / f"{v}.pt"
         shutil.copy(start, ck)
         train = dict(VARIANTS[v])
-        if "model" in train:  # the start's model configuration changed in the copy (a clamp, say)
+        for part in ("model", "guide"):  # the start's configuration changed in the copy (a clamp, the guide's move)
+            if part in train:
+                saved = torch.load(ck, weights_only=False)
+                saved[f"{part}_config"].update(train.pop(part))
+                torch.save(saved, ck)
+        if "box" in train:  # the start's transition box moved in the copy
             saved = torch.load(ck, weights_only=False)
-            saved["model_config"].update(train.pop("model"))
+            b = train.pop("box")
+            saved["model_state"]["transition.low"].fill_(-b)
+            saved["model_state"]["transition.high"].fill_(b)
             torch.save(saved, ck)
         trainer = Trainer
         if "model_lr_decay" in train:
             trainer = type("T", (_ModelDecayTrainer,), {"model_lr_decay": train.pop("model_lr_decay")})
         if "warmup_steps" in train:
             trainer = type("T", (_WarmupTrainer,), {"warmup_steps": train.pop("warmup_steps")})
+        if "means_step" in train:
+            trainer = type("T", (_SlowMeansTrainer,), {"means_step": train.pop("means_step")})
         if "exact_guide_weight" in train:
             trainer = type("T", (_ExactGuideTermTrainer,), {"exact_guide_weight": train.pop("exact_guide_weight")})
         for epoch in range(1, args.epochs + 1):

@@ -177,8 +177,8 @@ def test_the_models_move_makes_the_guide_step_the_models_transition_times_the_me
     unbound = DelipGuide(1, GuideConfig(combiner="smoother", move="model"))
     with pytest.raises(RuntimeError, match="bind_model"):
         unbound.log_prob(torch.zeros(3, 9, 1), obs, act, rew)
-    with pytest.raises(ValueError, match="smoother"):
-        GuideConfig(combiner="residual", move="model")
+    with pytest.raises(ValueError, match="move"):
+        GuideConfig(move="guide")
 
 
 def test_the_models_move_is_read_not_trained_by_the_guide():

@@ -383,3 +383,7 @@ def test_a_guide_on_the_models_move_trains_and_resumes(data, tmp_path):
     assert evaluate_elbo(model, guide, tr.heldout_data, seed=3) == evaluate_elbo(tr.model, tr.guide, tr.heldout_data, seed=3)
     old = {k: v for k, v in ck["guide_config"].items() if k != "move"}
     assert GuideConfig.from_saved(old).move == "learned"
+    with pytest.raises(TrainingError, match="--guide-move model"):  # refused before any work
+        Trainer(data, tmp_path / "jit.pt", seed=4, guide_config=GuideConfig(move="model"), config=TrainConfig(**SMALL, elbo="jit"),
+                progress=False, init_config=RANDOM)
+    assert not (tmp_path / "jit.pt").exists()

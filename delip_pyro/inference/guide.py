@@ -5,13 +5,16 @@ backward half summarises ``t..T`` as in the paper, its forward half ``1..t``);
 at each ``t`` a combiner maps its summary together with ``s_{t-1}`` (a learned ``s_0`` at ``t = 1``)
 and the action ``a_{t-1}`` that led to ``s_t`` to a K-component (4) Gaussian mixture over ``s_t``.
 
-Two combiners:
-- ``"residual"`` (default): ``q(s_t | s_{t-1}, ...) = sum_k w_k N(s_{t-1} + delta_k, sigma_k)`` with
+Three combiners:
+- ``"smoother"`` (default): ``q(s_t | s_{t-1})`` is a move times a K-component Gaussian backward
+  message read from the summary, the exact conditional's form; the move is a head of the guide
+  (``move="learned"``, default) or the model's own transition (``move="model"``).
+- ``"residual"``: ``q(s_t | s_{t-1}, ...) = sum_k w_k N(s_{t-1} + delta_k, sigma_k)`` with
   ``w, delta, sigma`` read from the summary alone. The increments are then independent given the
   data, so a whole trajectory is one vectorised mixture draw and a cumulative sum: no Python loop
   over time (fast), and a latent that integrates the actions' moves (it helps it follow position).
 - ``"full"``: the paper's literal combiner; ``s_{t-1}`` also enters the network (one step at a time).
-Both emit one Pyro site per step (``s_1 .. s_T``, each ``[B, D]``), matching the model.
+All emit one Pyro site per step (``s_1 .. s_T``, each ``[B, D]``), matching the model.
 """
 
 from __future__ import annotations
@@ -43,8 +46,11 @@ class GuideConfig:
     init_log_var: float = -3.0
     # smoother: the move times a learned backward message (docs/findings.md#does-the-guide-localise)
     combiner: Literal["residual", "full", "smoother"] = "smoother"
-    # the smoother's move: its own head ("learned"), or the model's prior and transition ("model"),
-    # which makes q's step the exact conditional's form, move times message, whatever the model learns
+    # the smoother's move: the guide's own head ("learned"), or the model's prior and transition
+    # ("model"), which makes q's step the exact conditional's form whatever the model learns. With
+    # "model" joint SVI kept every door on 5 seeds of 5 (4 of 5 with "learned"), but the exact start's
+    # fit degrades under it and it does not trace under JIT (docs/findings.md#the-models-move-in-the-guide).
+    # The other combiners have no move and ignore it
     move: Literal["learned", "model"] = "learned"
     init_start_spread: float = 5.0  # q(s_1)'s initial components sit at -spread..spread (the prior's scale)
 
@@ -53,8 +59,6 @@ class GuideConfig:
             raise ValueError(f"combiner must be 'residual', 'full' or 'smoother', got {self.combiner!r}")
         if self.move not in ("learned", "model"):
             raise ValueError(f"move must be 'learned' or 'model', got {self.move!r}")
-        if self.move == "model" and self.combiner != "smoother":
-            raise ValueError(f"move 'model' needs the smoother combiner, got combiner {self.combiner!r}")
         for name in ("rnn_hidden", "combiner_hidden", "n_components"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -383,6 +383,8 @@ class Trainer:
                                 f"the data of one with {data.obs_dim} and {data.n_actions}")
         if pre is not None:
             _check_pretrained(pre, pretrained, data)
+        if self.config.elbo == "jit" and guide_config.combiner == "smoother" and guide_config.move == "model":
+            raise TrainingError("--elbo jit cannot trace a guide whose move is the model's (--guide-move model); use --elbo trace")
         if self.config.model_states == "exact" and model_config.latent_dim != 1:
             raise TrainingError("--model-states exact needs a 1-D latent (an exact grid posterior)")
         self.model_config, self.guide_config = model_config, guide_config
