@@ -87,6 +87,8 @@ def main(argv=None) -> int:
     rows = []
     print(f"batch 100, T = {data.n_steps}, {args.threads} thread(s), {args.episodes} episodes per epoch")
     runs = [(c, m) for c in args.combiner for m in (args.move if c == "smoother" else ["learned"])]
+    if "jit" in args.elbo and ("smoother", "model") in runs:
+        p.error("--elbo jit cannot trace the model's move (--move model); pass --elbo trace with it")
     for combiner, move in runs:
         for elbo in args.elbo:
             r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed, move)
