@@ -85,8 +85,10 @@ def test_nan_in_data_stops_and_keeps_the_checkpoint(data, tmp_path):
     assert (tmp_path / "m.pt").read_bytes() == before
 
 
-def test_nan_in_parameters_stops_and_keeps_the_checkpoint(data, tmp_path):
-    tr = _trainer(data, tmp_path / "m.pt", max_epochs=3)
+@pytest.mark.parametrize("move", ["learned", "model"])
+def test_nan_in_parameters_stops_and_keeps_the_checkpoint(data, tmp_path, move):
+    tr = Trainer(data, tmp_path / "m.pt", seed=4, model_config=ModelConfig(hidden_dim=32), guide_config=GuideConfig(combiner_hidden=16, move=move),
+                 config=TrainConfig(**SMALL, max_epochs=3), progress=False, init_config=RANDOM)
     tr.run(max_epochs=1)
     before = (tmp_path / "m.pt").read_bytes()
     with torch.no_grad():

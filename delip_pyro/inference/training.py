@@ -803,8 +803,13 @@ class Trainer:
         args = (self.obs[index], self.act[index], index, ann, temper)
         if self.rew is not None:
             args += (self.rew[index],)
-        with self._step_context():
-            loss = self.svi.step(*args, n_total=self.act.shape[0])
+        try:
+            with self._step_context():
+                loss = self.svi.step(*args, n_total=self.act.shape[0])
+        except (RuntimeError, ValueError):
+            if self._params_finite():
+                raise
+            loss = math.nan  # non-finite parameters broke a draw (a guide on the model's move samples through them)
         self.step += 1
         if not math.isfinite(loss):
             raise NonFiniteLossError(
