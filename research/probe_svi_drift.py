@@ -189,16 +189,14 @@ def main(argv=None) -> int:
         ck = out / f"{v}.pt"
         shutil.copy(start, ck)
         train = dict(VARIANTS[v])
-        for part in ("model", "guide"):  # the start's configuration changed in the copy (a clamp, the guide's move)
-            if part in train:
-                saved = torch.load(ck, weights_only=False)
-                saved[f"{part}_config"].update(train.pop(part))
-                torch.save(saved, ck)
-        if "box" in train:  # the start's transition box moved in the copy
+        if {"model", "guide", "box"} & train.keys():  # the start changed in the copy: a clamp, the guide's move, the box
             saved = torch.load(ck, weights_only=False)
-            b = train.pop("box")
-            saved["model_state"]["transition.low"].fill_(-b)
-            saved["model_state"]["transition.high"].fill_(b)
+            for part in ("model", "guide"):
+                saved[f"{part}_config"].update(train.pop(part, {}))
+            if "box" in train:
+                b = train.pop("box")
+                saved["model_state"]["transition.low"].fill_(-b)
+                saved["model_state"]["transition.high"].fill_(b)
             torch.save(saved, ck)
         trainer = Trainer
         if "model_lr_decay" in train:

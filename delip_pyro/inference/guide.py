@@ -197,9 +197,11 @@ class DelipGuide(nn.Module):
         log_v = out[..., K + K * D :].reshape(lead + (K, D)).clamp(self.model_config.min_log_var, self.model_config.max_log_var + 4)
         return out[..., :K], means, torch.exp(log_v)
 
-    def _smoother_parts(self, hid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tuple]:
+    def _smoother_parts(self, hid: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, tuple]:
         """Smoother combiner, what depends on ``hid [..., H]`` alone (every step at once): the move's
-        ``delta [..., D]`` and ``sigma [..., D]``, and the message."""
+        ``delta [..., D]`` and ``sigma [..., D]`` (None when the move is the model's), and the message."""
+        if self.config.move == "model":
+            return None, None, self.message(hid)
         D = self.latent_dim
         move = self.out_move(hid)
         sigma = clamped_scale(move[..., D:], self.clamp_on, self.model_config, transition=True)
@@ -282,7 +284,8 @@ class DelipGuide(nn.Module):
                 hid = torch.tanh(pre)
                 delta, sigma, (logits, m, v) = self._smoother_parts(hid)
                 for t in pyro.markov(range(T)):
-                    parts = (delta[:, t], sigma[:, t], (logits[:, t], m[:, t], v[:, t]))
+                    move_t = (None, None) if delta is None else (delta[:, t], sigma[:, t])
+                    parts = (*move_t, (logits[:, t], m[:, t], v[:, t]))
                     a_prev = actions[:, t - 1] if t > 0 else None
                     with poutine.scale(scale=annealing):
                         s = pyro.sample(f"s_{t + 1}", self._smoother_step(hid[:, t], s, t == 0, parts, prev_action=a_prev))
