@@ -121,25 +121,44 @@ def test_bounded_transition_holds_the_mean_in_its_box():
     assert grid[0] < -30 and grid[-1] > 35
 
 
-def test_exact_start_makes_the_guide_localise_on_a_known_model():
-    """A known-good 1-D model; the smoother guide fitted to its exact posterior places held-out robots."""
+@pytest.mark.parametrize("move, fit_paths", [("learned", True), ("model", False)])
+def test_exact_start_makes_the_guide_localise_on_a_known_model(move, fit_paths):
+    """A known-good 1-D model; the smoother guide fitted to its exact posterior places held-out robots,
+    with its own move (paths and messages) or the model's (the messages alone)."""
     torch.manual_seed(0)
     data = collect_random(300, seed=0)
     model = DelipModel(ModelConfig(latent_dim=1))
     fit_reference_model(model, data, steps=400)
     obs, act, rew = data_tensors(data)
-    guide = DelipGuide(1, GuideConfig(combiner="smoother"), model.config)
+    guide = DelipGuide(1, GuideConfig(combiner="smoother", move=move), model.config)
     guide.bind_model(model)
     posterior = GridPosterior(model, obs, act, rew, points=161)
     exact = exact_log_likelihood(model, obs[:50], act[:50], rew[:50], points=161)
     held = collect_random(100, seed=1)
     h_obs, h_act, h_rew = data_tensors(held)
     before = align(guide.sample_states(h_obs, h_act, h_rew, mean=True).numpy(), held.positions).r2
-    losses = fit_guide_to_posterior(guide, posterior, obs, act, rew, steps=400, batch_size=50, lr=1e-2)
+    losses = fit_guide_to_posterior(guide, posterior, obs, act, rew, steps=400, batch_size=50, lr=1e-2, fit_paths=fit_paths)
     after = align(guide.sample_states(h_obs, h_act, h_rew, mean=True).numpy(), held.positions).r2
     assert losses[-1] < losses[0]
     assert before < 0.5 < 0.8 < after
     assert math.isfinite(exact) and exact > 0  # the task's signals are sharp: well above a flat model's
+
+
+def test_the_messages_alone_train_only_the_message():
+    """``fit_paths=False`` fits the smoother's message and leaves its move's parts as they were."""
+    torch.manual_seed(0)
+    data = collect_random(20, seed=0)
+    obs, act, rew = data_tensors(data)
+    model = DelipModel(ModelConfig(latent_dim=1))
+    posterior = GridPosterior(model, obs, act, rew, points=41)
+    guide = DelipGuide(1, GuideConfig(combiner="smoother"), model.config)
+    move = [p.detach().clone() for p in (guide.s0, guide.start_log_scale, guide.out_move.weight)]
+    message = guide.out_message.weight.detach().clone()
+    fit_guide_to_posterior(guide, posterior, obs, act, rew, steps=3, batch_size=5, fit_paths=False)
+    assert all(torch.equal(p, q) for p, q in zip(move, (guide.s0, guide.start_log_scale, guide.out_move.weight)))
+    assert not torch.equal(message, guide.out_message.weight)
+    with pytest.raises(ValueError, match="nothing to fit for the 'residual' combiner"):
+        fit_guide_to_posterior(DelipGuide(1, GuideConfig(combiner="residual")), posterior, obs, act, rew, steps=1, fit_paths=False)
 
 
 def test_the_pyro_guide_scores_its_draws_as_log_prob_does():

@@ -10,7 +10,7 @@ from delip_pyro.data import collect_random
 from delip_pyro.envs import DoorsPOMDP
 from delip_pyro.inference.guide import GuideConfig
 from delip_pyro.inference.init.grid_em import GridEMConfig, GridFit, LandmarkWarning
-from delip_pyro.inference.init.start import InitConfig, InitializationError, regress_maps, set_transition
+from delip_pyro.inference.init.start import InitConfig, InitializationError, exact_targets, regress_maps, set_transition
 from delip_pyro.inference.model import DelipModel, ModelConfig
 from delip_pyro.inference.training import TrainConfig, Trainer
 
@@ -55,6 +55,15 @@ def test_init_config_rejects_bad_values():
         InitConfig(method="magic")
     with pytest.raises(InitializationError, match="init episodes must be >= 1"):
         InitConfig(episodes=0)
+    with pytest.raises(InitializationError, match="init exact_targets must be 'auto', 'paths\\+messages' or 'messages'"):
+        InitConfig(exact_targets="paths")
+
+
+def test_the_exact_start_fits_the_messages_alone_for_the_models_move():
+    assert exact_targets(InitConfig(), GuideConfig(move="model")) == "messages"
+    assert exact_targets(InitConfig(), GuideConfig(move="learned")) == "paths+messages"
+    assert exact_targets(InitConfig(), GuideConfig(combiner="residual", move="model")) == "paths+messages"  # no message of its own
+    assert exact_targets(InitConfig(exact_targets="paths+messages"), GuideConfig(move="model")) == "paths+messages"
 
 
 FAST_GRID = GridEMConfig(iters=4, walls_at=3, freeze_moves=1, smooth_iters=2)

@@ -354,6 +354,10 @@ def test_exact_model_states_follow_the_exact_likelihoods_gradient(data, tmp_path
         TrainConfig(model_states="exact", guide_objective="sleep")
     with pytest.raises(TrainingError, match="needs a 1-D latent"):  # before the start's work
         Trainer(data, tmp_path / "d2.pt", seed=0, model_config=ModelConfig(latent_dim=2), config=TrainConfig(model_states="exact"), progress=False)
+    with pytest.raises(TrainingError, match="exact-targets messages needs the smoother"):  # before the start's work
+        Trainer(data, tmp_path / "res.pt", seed=0, guide_config=GuideConfig(combiner="residual"), init_config=InitConfig(exact_targets="messages"),
+                progress=False)
+    assert not (tmp_path / "res.pt").exists()
 
 
 def test_the_guide_can_learn_at_its_own_step_size(data, tmp_path):

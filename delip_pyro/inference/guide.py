@@ -63,6 +63,11 @@ class GuideConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
+    @property
+    def uses_model_move(self) -> bool:
+        """Whether the guide's steps read the model's prior and transition (the smoother with ``move="model"``)."""
+        return self.combiner == "smoother" and self.move == "model"
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -200,7 +205,7 @@ class DelipGuide(nn.Module):
     def _smoother_parts(self, hid: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, tuple]:
         """Smoother combiner, what depends on ``hid [..., H]`` alone (every step at once): the move's
         ``delta [..., D]`` and ``sigma [..., D]`` (None when the move is the model's), and the message."""
-        if self.config.move == "model":
+        if self.config.uses_model_move:
             return None, None, self.message(hid)
         D = self.latent_dim
         move = self.out_move(hid)
@@ -215,7 +220,7 @@ class DelipGuide(nn.Module):
         exact conditional has this form for a Gaussian message. ``parts``: :meth:`_smoother_parts` of
         ``hid``, if already computed."""
         delta, sigma, (logits, m, v) = parts if parts is not None else self._smoother_parts(hid)
-        if self.config.move == "model":
+        if self.config.uses_model_move:
             pred, sigma = self._model_move(s_prev, prev_action, start)
         elif start:
             pred = self.s0.expand_as(s_prev)

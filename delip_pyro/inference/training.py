@@ -383,7 +383,7 @@ class Trainer:
                                 f"the data of one with {data.obs_dim} and {data.n_actions}")
         if pre is not None:
             _check_pretrained(pre, pretrained, data)
-        if self.config.elbo == "jit" and guide_config.combiner == "smoother" and guide_config.move == "model":
+        if self.config.elbo == "jit" and guide_config.uses_model_move:
             raise TrainingError("--elbo jit cannot trace a guide whose move is the model's (--guide-move model); use --elbo trace")
         if self.config.model_states == "exact" and model_config.latent_dim != 1:
             raise TrainingError("--model-states exact needs a 1-D latent (an exact grid posterior)")
@@ -391,6 +391,8 @@ class Trainer:
         self.init_config, self.grid_config = init_config or InitConfig(), grid_config or GridEMConfig()
         if self.config.mode == "rewards-only":  # the pretrained model is the start
             self.init_config = InitConfig(method="random")
+        if self.init_config.exact_targets == "messages" and guide_config.combiner != "smoother":
+            raise TrainingError(f"--init-exact-targets messages needs the smoother combiner (the {guide_config.combiner!r} guide has no message)")
         self.schedule = resolve_schedule(self.config, self.init_config.method)
 
     def _saved_start(self, resumed: dict) -> tuple[InitConfig, GridEMConfig]:

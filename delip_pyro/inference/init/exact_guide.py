@@ -68,11 +68,13 @@ class GridPosterior:
 
 def fit_guide_to_posterior(
     guide, posterior: GridPosterior, obs, act, rew, steps: int, batch_size: int = 100, lr: float = 3e-3,
-    n_points: int = 16, seed: int = 0, on_step: Callable[[float], None] | None = None,
+    n_points: int = 16, seed: int = 0, on_step: Callable[[float], None] | None = None, fit_paths: bool = True,
 ) -> list[float]:
     """Train ``guide`` on the exact posterior of the episodes ``posterior`` was computed on: maximise
-    ``log q`` of its paths and (smoother combiner) the messages' fit, per step. Returns the loss
-    per step (nats per time step)."""
+    ``log q`` of its paths (``fit_paths``) and (smoother combiner) the messages' fit, per step.
+    Returns the loss per step (nats per time step)."""
+    if not fit_paths and guide.config.combiner != "smoother":
+        raise ValueError(f"fit_paths=False leaves nothing to fit for the {guide.config.combiner!r} combiner (it has no message)")
     gen = torch.Generator().manual_seed(seed)
     D = guide.latent_dim
 
@@ -82,7 +84,7 @@ def fit_guide_to_posterior(
         r = rew[b] if rew is not None and guide.config.reward_input else None
         # coordinates beyond the first are not on the grid: the guide learns them at the prior's mean, 0
         states = torch.cat([paths, torch.zeros(*paths.shape[:2], D - 1)], -1)
-        total = -guide.log_prob(states, obs[b], act[b], r).mean() / act.shape[1]
+        total = -guide.log_prob(states, obs[b], act[b], r).mean() / act.shape[1] if fit_paths else 0.0
         if guide.config.combiner == "smoother":
             weights = torch.full(points.shape, 1.0 / n_points)
             total = total + guide.message_cross_entropy(obs[b], act[b], r, points, weights).mean()

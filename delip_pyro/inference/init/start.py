@@ -50,12 +50,18 @@ class InitConfig:
     batch_size: int = 100
     exact_points: int = 241  # grid points of the exact posterior
     exact_draws: int = 16  # draws from each step's exact backward message per guide step
+    # what the exact start fits: the log q of exact paths and the smoother's messages, or the messages
+    # alone; "auto": the messages alone for a guide whose move is the model's (it cannot widen its
+    # steps to the grid's jittered paths; docs/findings.md#the-models-move-in-the-guide), else both
+    exact_targets: Literal["auto", "paths+messages", "messages"] = "auto"
 
     def __post_init__(self) -> None:
         if self.method not in ("random", "grid-em"):
             raise InitializationError(f"init method must be 'random' or 'grid-em', got {self.method!r}")
         if self.guide_start not in ("exact", "sleep"):
             raise InitializationError(f"init guide_start must be 'exact' or 'sleep', got {self.guide_start!r}")
+        if self.exact_targets not in ("auto", "paths+messages", "messages"):
+            raise InitializationError(f"init exact_targets must be 'auto', 'paths+messages' or 'messages', got {self.exact_targets!r}")
         if self.exact_points < 8 or self.exact_draws < 1:
             raise InitializationError(f"init exact_points must be >= 8 and exact_draws >= 1, got {self.exact_points} and {self.exact_draws}")
         for name in ("episodes", "regress_steps", "batch_size"):
@@ -198,6 +204,7 @@ def initialize_from_grid_em(
         "doors_along_latent": doors,
         **errors,
         "guide_start": config.guide_start,
+        "exact_targets": exact_targets(config, guide.config) if config.guide_start == "exact" else None,
         "guide_loss_first_last": [guide_losses[0], float(sum(guide_losses[-50:]) / len(guide_losses[-50:]))] if guide_losses else None,
         "seconds": {"grid_em": round(t1 - t0, 1), "regression": round(t2 - t1, 1), "guide": round(t3 - t2, 1)},
     }
@@ -225,7 +232,15 @@ def _start_guide(model, guide, observations, actions, rewards, config: InitConfi
         rew = rewards[:n] if rewards is not None else None
         posterior = GridPosterior(model, observations[:n], actions[:n], rew, points=config.exact_points)
         return fit_guide_to_posterior(guide, posterior, observations[:n], actions[:n], rew, config.guide_steps, config.batch_size,
-                                      config.guide_lr, n_points=config.exact_draws, seed=seed, on_step=on_step)
+                                      config.guide_lr, n_points=config.exact_draws, seed=seed, on_step=on_step,
+                                      fit_paths=exact_targets(config, guide.config) == "paths+messages")
+
+
+def exact_targets(config: InitConfig, guide_config) -> str:
+    """What the exact start fits for this guide: ``config.exact_targets``, with "auto" resolved."""
+    if config.exact_targets != "auto":
+        return config.exact_targets
+    return "messages" if guide_config.uses_model_move else "paths+messages"
 
 
 def _bar(progress: bool, total: int, desc: str):
