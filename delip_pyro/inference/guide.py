@@ -7,8 +7,8 @@ and the action ``a_{t-1}`` that led to ``s_t`` to a K-component (4) Gaussian mix
 
 Three combiners:
 - ``"smoother"`` (default): ``q(s_t | s_{t-1})`` is a move times a K-component Gaussian backward
-  message read from the summary, the exact conditional's form; the move is a head of the guide
-  (``move="learned"``, default) or the model's own transition (``move="model"``).
+  message read from the summary, the exact conditional's form; the move is the model's own prior
+  and transition (``move="model"``, default) or a head of the guide (``move="learned"``).
 - ``"residual"``: ``q(s_t | s_{t-1}, ...) = sum_k w_k N(s_{t-1} + delta_k, sigma_k)`` with
   ``w, delta, sigma`` read from the summary alone. The increments are then independent given the
   data, so a whole trajectory is one vectorised mixture draw and a cumulative sum: no Python loop
@@ -46,12 +46,11 @@ class GuideConfig:
     init_log_var: float = -3.0
     # smoother: the move times a learned backward message (docs/findings.md#does-the-guide-localise)
     combiner: Literal["residual", "full", "smoother"] = "smoother"
-    # the smoother's move: the guide's own head ("learned"), or the model's prior and transition
-    # ("model"), which makes q's step the exact conditional's form whatever the model learns. With
-    # "model" joint SVI kept every door on 5 seeds of 5 (4 of 5 with "learned"), but the exact start's
-    # fit degrades under it and it does not trace under JIT (docs/findings.md#the-models-move-in-the-guide).
-    # The other combiners have no move and ignore it
-    move: Literal["learned", "model"] = "learned"
+    # the smoother's move: the model's prior and transition ("model"), which makes q's step the exact
+    # conditional's form whatever the model learns, or the guide's own head ("learned"). With "model"
+    # joint SVI kept every door on 10 runs of 10 (4 of 5 with "learned"); it does not trace under JIT
+    # (docs/findings.md#the-models-move-in-the-guide). The other combiners have no move and ignore it
+    move: Literal["learned", "model"] = "model"
     init_start_spread: float = 5.0  # q(s_1)'s initial components sit at -spread..spread (the prior's scale)
 
     def __post_init__(self) -> None:
