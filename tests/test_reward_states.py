@@ -168,6 +168,10 @@ def test_a_compiled_elbo_fits_at_the_paths_redrawn_since_it_was_traced(pretraine
     from pyro.infer import Trace_ELBO
 
     path, _ = pretrained
+    saved = torch.load(path, weights_only=False)
+    saved["guide_config"]["move"] = "learned"  # JIT traces the guide's own move only
+    path = tmp_path / "pre_learned.pt"
+    torch.save(saved, path)
     rewarded = collect_random(30, seed=8, n_steps=40)
     # one path per episode, so that the guide draws nothing and the two losses can be compared exactly
     cfg = TrainConfig(mode="rewards-only", batch_size=10, max_epochs=4, reward_redraw_steps=3, reward_redraw_after=0, reward_paths=1, patience=0, elbo="jit")

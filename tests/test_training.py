@@ -25,10 +25,11 @@ def data():
     return collect_random(50, seed=11, n_steps=15)
 
 
-def _trainer(data, path, **kw):
+def _trainer(data, path, move=None, **kw):
     extra = {k: kw.pop(k) for k in list(kw) if k in ("pretrained", "resume", "force")}
     cfg = TrainConfig(**{**SMALL, **kw})
-    return Trainer(data, path, seed=4, model_config=ModelConfig(hidden_dim=32), guide_config=GuideConfig(combiner_hidden=16), config=cfg, progress=False, init_config=RANDOM, **extra)
+    guide = GuideConfig(combiner_hidden=16, **({"move": move} if move else {}))
+    return Trainer(data, path, seed=4, model_config=ModelConfig(hidden_dim=32), guide_config=guide, config=cfg, progress=False, init_config=RANDOM, **extra)
 
 
 def test_elbo_improves_on_a_small_dataset(data, tmp_path):
@@ -115,7 +116,7 @@ def test_rewards_only_changes_only_the_reward_parameters(data, tmp_path):
 
 
 def test_jit_elbo_trains(data, tmp_path):
-    tr = _trainer(data, tmp_path / "m.pt", max_epochs=1, elbo="jit", guide_objective="elbo")
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=1, elbo="jit", guide_objective="elbo", move="learned")  # JIT traces the guide's own move only
     out = tr.run()
     assert math.isfinite(out["heldout_elbo_per_step"])
     out = tr.run(max_epochs=2)  # a second run re-traces: its param store was cleared
