@@ -48,8 +48,9 @@ class GuideConfig:
     combiner: Literal["residual", "full", "smoother"] = "smoother"
     # the smoother's move: the model's prior and transition ("model"), which makes q's step the exact
     # conditional's form whatever the model learns, or the guide's own head ("learned"). With "model"
-    # joint SVI kept every door on 10 runs of 10 (4 of 5 with "learned"); it does not trace under JIT
-    # (docs/findings.md#the-models-move-in-the-guide). The other combiners have no move and ignore it
+    # joint SVI kept every door, the goal and no spurious door on 9 runs of 10 (4 of 5 with "learned");
+    # it does not trace under JIT (docs/findings.md#the-models-move-in-the-guide). The other combiners
+    # have no move and ignore it
     move: Literal["learned", "model"] = "model"
     init_start_spread: float = 5.0  # q(s_1)'s initial components sit at -spread..spread (the prior's scale)
 
