@@ -51,11 +51,13 @@ class GridPosterior:
         self.P = P.float()
         self.alpha, self.messages = torch.cat(alphas), torch.cat(messages)
 
-    def draw(self, index: torch.Tensor, n_points: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-        """For episodes ``index [B]``: paths from the joint posterior ``[B, T, 1]`` and ``n_points``
-        draws from each step's backward message ``[B, T, n_points]``, spread uniformly within their cells."""
+    def draw(self, index: torch.Tensor, n_points: int, generator: torch.Generator,
+             paths: bool = True) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """For episodes ``index [B]``: paths from the joint posterior ``[B, T, 1]`` (None unless
+        ``paths``) and ``n_points`` draws from each step's backward message ``[B, T, n_points]``,
+        spread uniformly within their cells."""
         grid, h = self.grid.float(), float(self.grid[1] - self.grid[0])
-        cells = sample_paths(self.alpha[index], self.P, self.act[index], generator)
+        cells = sample_paths(self.alpha[index], self.P, self.act[index], generator) if paths else None
         msg = self.messages[index]
         B, T, G = msg.shape
         points = torch.multinomial(msg.reshape(B * T, G) + 1e-30, n_points, replacement=True, generator=generator).view(B, T, n_points)
@@ -63,7 +65,7 @@ class GridPosterior:
         def jitter(c):
             return grid[c] + h * (torch.rand(c.shape, generator=generator) - 0.5)
 
-        return jitter(cells)[..., None], jitter(points)
+        return None if cells is None else jitter(cells)[..., None], jitter(points)
 
 
 def fit_guide_to_posterior(
@@ -80,11 +82,12 @@ def fit_guide_to_posterior(
 
     def loss():
         b = torch.randint(0, len(act), (batch_size,), generator=gen)
-        paths, points = posterior.draw(b, n_points, gen)
+        paths, points = posterior.draw(b, n_points, gen, paths=fit_paths)
         r = rew[b] if rew is not None and guide.config.reward_input else None
-        # coordinates beyond the first are not on the grid: the guide learns them at the prior's mean, 0
-        states = torch.cat([paths, torch.zeros(*paths.shape[:2], D - 1)], -1)
-        total = -guide.log_prob(states, obs[b], act[b], r).mean() / act.shape[1] if fit_paths else 0.0
+        total = 0.0
+        if fit_paths:  # coordinates beyond the first are not on the grid: the guide learns them at the prior's mean, 0
+            states = torch.cat([paths, torch.zeros(*paths.shape[:2], D - 1)], -1)
+            total = -guide.log_prob(states, obs[b], act[b], r).mean() / act.shape[1]
         if guide.config.combiner == "smoother":
             weights = torch.full(points.shape, 1.0 / n_points)
             total = total + guide.message_cross_entropy(obs[b], act[b], r, points, weights).mean()
