@@ -30,6 +30,10 @@ def test_backward_messages_times_the_prediction_are_the_smoothing_posteriors():
     _, gamma = smooth(log_p0, P, log_e, act)
     _, alpha = forward(log_p0, P, log_e, act)
     msg = backward_messages(P, log_e, act)
+    rest = backward_messages(P, log_e, act, include_step=False)  # the step's emission left out
+    with_step = rest * torch.exp(log_e)
+    assert torch.allclose(with_step / with_step.sum(-1, keepdim=True), msg, atol=1e-10)
+    assert torch.allclose(rest[:, -1], torch.full_like(rest[:, -1], 1.0 / len(grid)))  # nothing after the last step
     first = torch.exp(log_p0) * msg[:, 0]
     assert torch.allclose(first / first.sum(-1, keepdim=True), gamma[:, 0], atol=1e-10)
     for t in range(1, act.shape[1]):
@@ -121,18 +125,19 @@ def test_bounded_transition_holds_the_mean_in_its_box():
     assert grid[0] < -30 and grid[-1] > 35
 
 
-@pytest.mark.parametrize("move, fit_paths", [("learned", True), ("model", False)])
-def test_exact_start_makes_the_guide_localise_on_a_known_model(move, fit_paths):
+@pytest.mark.parametrize("move, fit_paths, emission", [("learned", True, "learned"), ("model", False, "learned"), ("model", False, "model")])
+def test_exact_start_makes_the_guide_localise_on_a_known_model(move, fit_paths, emission):
     """A known-good 1-D model; the smoother guide fitted to its exact posterior places held-out robots,
-    with its own move (paths and messages) or the model's (the messages alone)."""
+    with its own move (paths and messages), the model's (the messages alone), or the model's move and
+    emission (the messages of the rest of the episode)."""
     torch.manual_seed(0)
     data = collect_random(300, seed=0)
     model = DelipModel(ModelConfig(latent_dim=1))
     fit_reference_model(model, data, steps=400)
     obs, act, rew = data_tensors(data)
-    guide = DelipGuide(1, GuideConfig(combiner="smoother", move=move), model.config)
+    guide = DelipGuide(1, GuideConfig(combiner="smoother", move=move, emission=emission), model.config)
     guide.bind_model(model)
-    posterior = GridPosterior(model, obs, act, rew, points=161)
+    posterior = GridPosterior(model, obs, act, rew, points=161, include_step=emission == "learned")
     exact = exact_log_likelihood(model, obs[:50], act[:50], rew[:50], points=161)
     held = collect_random(100, seed=1)
     h_obs, h_act, h_rew = data_tensors(held)
@@ -140,7 +145,9 @@ def test_exact_start_makes_the_guide_localise_on_a_known_model(move, fit_paths):
     losses = fit_guide_to_posterior(guide, posterior, obs, act, rew, steps=400, batch_size=50, lr=1e-2, fit_paths=fit_paths)
     after = align(guide.sample_states(h_obs, h_act, h_rew, mean=True).numpy(), held.positions).r2
     assert losses[-1] < losses[0]
-    assert before < 0.5 < 0.8 < after
+    assert after > 0.8 and after > before + 0.1
+    if emission == "learned":  # untrained, the guide is dead reckoning (with the model's emission, a filter)
+        assert before < 0.5
     assert math.isfinite(exact) and exact > 0  # the task's signals are sharp: well above a flat model's
 
 
@@ -210,3 +217,51 @@ def test_the_models_move_is_read_not_trained_by_the_guide():
     guide.log_prob(states, obs, act, rew).sum().backward()
     assert all(p.grad is None for p in model.parameters())
     assert states.grad is not None and states.grad[:, :-1].abs().sum() > 0
+
+
+def test_the_models_emission_makes_the_step_the_models_move_times_its_emission():
+    """emission="model": with a vague message, q(s_t | s_{t-1}) is the model's transition times its
+    emission of the step, normalised; the Pyro guide, ``log_prob`` and ``sample_states`` agree."""
+    from pyro import poutine
+
+    torch.manual_seed(3)
+    model, guide = build(ModelConfig(latent_dim=1), GuideConfig(emission="model", knot_spacing=0.02))
+    with torch.no_grad():
+        model.transition.log_var.fill_(math.log(0.3**2))
+        guide.out_message.weight.zero_(), guide.out_message.bias[-4:].fill_(guide.model_config.max_log_var + 4)
+    obs, act, rew = torch.rand(2, 9, 3), torch.randint(0, 3, (2, 9)), torch.rand(2, 9)
+    maps = guide.emission_maps()
+    s_prev = torch.tensor([[1.0], [-2.0]])
+    d = guide.step_distribution(torch.zeros(2, guide.config.combiner_hidden), s_prev, prev_action=act[:, 3],
+                                evidence=guide.evidence(maps, obs, act, rew, 4))
+    g = torch.linspace(-5, 5, 20001)
+    loc, scale = model.transition_params(s_prev, act[:, 3])
+    o_loc, o_scale = model.observation_params(g[:, None])
+    for b in range(2):
+        log_e = torch.distributions.Normal(o_loc, o_scale).log_prob(obs[b, 4]).sum(-1)
+        r_loc, r_scale = model.reward_params(g[:, None], act[b, 4].expand(len(g)))
+        log_e = log_e + torch.distributions.Normal(r_loc, r_scale).log_prob(rew[b, 4])
+        log_p = torch.distributions.Normal(loc[b], scale[b]).log_prob(g) + log_e
+        target = torch.exp(log_p - log_p.max())
+        target = target / (target.sum() * float(g[1] - g[0]))
+        q = d.log_prob(torch.stack([g, g], 1)[..., None])[:, b].exp()
+        assert torch.allclose(q.float(), target, atol=0.02 * float(target.max()))
+        assert float(d.mean[b]) == pytest.approx(float((g * target).sum() * (g[1] - g[0])), abs=0.01)
+    tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
+    tr.compute_log_prob()
+    from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-3)
+    assert guide.sample_states(obs, act, rew, mean=True).shape == (2, 9, 1)
+
+
+def test_the_models_emission_is_validated():
+    with pytest.raises(ValueError, match="move='model'"):
+        GuideConfig(emission="model", move="learned")
+    with pytest.raises(ValueError, match="emission must be"):
+        GuideConfig(emission="exact")
+    with pytest.raises(ValueError, match="knot_spacing must be > 0"):
+        GuideConfig(emission="model", knot_spacing=0.0)
+    with pytest.raises(ValueError, match="1-D latent"):
+        DelipGuide(2, GuideConfig(emission="model"))
+    with pytest.raises(RuntimeError, match="bind_model"):
+        DelipGuide(1, GuideConfig(emission="model")).emission_maps()

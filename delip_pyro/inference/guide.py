@@ -31,7 +31,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from .mixture import MixtureOfDiagNormals
-from .model import ModelConfig, clamped_scale
+from .model import ModelConfig, clamped_scale, emission_at
+from .tilted import TiltedNormal
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,15 @@ class GuideConfig:
     # it does not trace under JIT (docs/findings.md#the-models-move-in-the-guide). The other combiners
     # have no move and ignore it
     move: Literal["learned", "model"] = "model"
+    # the smoother's emission: "model" puts the model's own p(o_t, r_t | s_t), on knots every
+    # knot_spacing over +-knot_half_width, into q(s_t | s_{t-1}), a Gaussian move tilted by a
+    # piecewise-linear log-weight, so that the message carries only the rest of the episode and a
+    # step-like signal cuts the move where it switches (1-D latents with the model's move;
+    # docs/findings.md#the-models-emission-in-the-guide). "learned": the message carries the step too
+    emission: Literal["learned", "model"] = "learned"
+    knot_spacing: float = 0.05
+    knot_half_width: float = 24.0
+    knot_window: float = 10.0  # after t = 1, the knots within this many of the move's sds are used
     init_start_spread: float = 5.0  # q(s_1)'s initial components sit at -spread..spread (the prior's scale)
 
     def __post_init__(self) -> None:
@@ -59,6 +69,17 @@ class GuideConfig:
             raise ValueError(f"combiner must be 'residual', 'full' or 'smoother', got {self.combiner!r}")
         if self.move not in ("learned", "model"):
             raise ValueError(f"move must be 'learned' or 'model', got {self.move!r}")
+        if self.emission not in ("learned", "model"):
+            raise ValueError(f"emission must be 'learned' or 'model', got {self.emission!r}")
+        if self.emission == "model" and not self.uses_model_move:
+            raise ValueError("emission='model' needs the smoother combiner with the model's move (move='model'), "
+                             f"got combiner {self.combiner!r} and move {self.move!r}")
+        for name in ("knot_spacing", "knot_half_width", "knot_window"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.emission == "model" and not 2 <= 2 * self.knot_half_width / self.knot_spacing <= 100_000:
+            raise ValueError(f"knot_half_width / knot_spacing gives {2 * self.knot_half_width / self.knot_spacing:.0f} "
+                             "knots; use between 2 and 100,000")
         for name in ("rnn_hidden", "combiner_hidden", "n_components"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -75,7 +96,7 @@ class GuideConfig:
     def from_saved(cls, d: dict) -> "GuideConfig":
         """The configuration a checkpoint was trained with; fields it predates keep the behaviour of
         its time (the guide's own move), not today's defaults."""
-        return cls(**{"move": "learned", **d})
+        return cls(**{"move": "learned", "emission": "learned", **d})
 
 
 class DelipGuide(nn.Module):
@@ -101,6 +122,11 @@ class DelipGuide(nn.Module):
             self._mixture_heads(H, K, D)
         self.register_buffer("clamp_on", torch.tensor(0.0))
         self._move_model = None
+        if config.emission == "model":
+            if D != 1:
+                raise ValueError(f"emission='model' puts the model's emission on knots of a 1-D latent; this guide's latent has {D} dimensions")
+            n = int(round(2 * config.knot_half_width / config.knot_spacing)) + 1
+            self.register_buffer("knots", torch.linspace(-config.knot_half_width, config.knot_half_width, n, dtype=torch.float64), persistent=False)
 
     def bind_model(self, model) -> None:
         """The model whose prior and transition are the smoother's move (``move="model"``); held as a
@@ -120,6 +146,42 @@ class DelipGuide(nn.Module):
         held = {name: p.detach() for name, p in model.transition.named_parameters()}
         loc, log_var = torch.func.functional_call(model.transition, held, (s_prev, prev_action))
         return loc, model.scale_from_log_var(log_var, "transition")
+
+    def emission_maps(self) -> tuple[torch.Tensor, ...] | None:
+        """``emission="model"``: the model's observation and reward distributions at the knots
+        (:meth:`DelipModel.emission_maps`, read, not trained); None otherwise."""
+        if self.config.emission != "model":
+            return None
+        if self._move_model is None:
+            raise RuntimeError("this guide's emission is the model's (emission='model'): call bind_model(model) first")
+        return self._move_model.emission_maps(self.knots.to(self.s0.dtype)[:, None])
+
+    def evidence(self, maps, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None, t) -> tuple | None:
+        """What :meth:`step_distribution` needs of step(s) ``t`` (an index or a slice) for ``emission="model"``:
+        ``(maps, o_t, a_t, r_t)``, the rewards only if this guide reads them; None when ``maps`` is None."""
+        if maps is None:
+            return None
+        r = rewards[:, t] if rewards is not None and self.config.reward_input else None
+        return maps, observations[:, t], actions[:, t], r
+
+    def _tilted_step(self, pred: torch.Tensor, sigma: torch.Tensor, message: tuple, evidence: tuple, start: bool) -> TiltedNormal:
+        """``emission="model"``: the move ``N(pred, sigma) [..., 1]`` tilted by the model's emission of
+        ``evidence`` and the message's log-density on the knots (all of them at ``t = 1``, else a window
+        around ``pred``)."""
+        x, G = self.knots, self.knots.numel()
+        h = float(x[1] - x[0])
+        if start:
+            idx = torch.arange(G, device=x.device).expand(pred.shape[:-1] + (G,))
+        else:
+            W = min(G, int(math.ceil(2 * self.config.knot_window * float(sigma.detach().max()) / h)) + 2)
+            i0 = (torch.round((pred[..., 0].detach().double() - x[0]) / h).long() - W // 2).clamp(0, G - W)
+            idx = i0.unsqueeze(-1) + torch.arange(W, device=i0.device)
+        knots = x[idx]
+        logits, m, v = message
+        k = knots.to(m.dtype).unsqueeze(-1)  # [..., W, 1] against the components [..., 1, K]
+        log_pdf = -0.5 * ((k - m[..., 0].unsqueeze(-2)) ** 2 / v[..., 0].unsqueeze(-2) + torch.log(2 * math.pi * v[..., 0].unsqueeze(-2)))
+        log_msg = torch.logsumexp(torch.log_softmax(logits, -1).unsqueeze(-2) + log_pdf, -1)
+        return TiltedNormal(pred, sigma, knots, emission_at(evidence[0], idx, *evidence[1:]) + log_msg.double())
 
     def _mixture_heads(self, H: int, K: int, D: int) -> None:
         """The residual and full combiners' heads: a K-component mixture of steps, and its own for ``q(s_1)``."""
@@ -182,11 +244,12 @@ class DelipGuide(nn.Module):
         return delta, scales, out[..., :K]
 
     def step_distribution(self, pre_t: torch.Tensor, s_prev: torch.Tensor, start: bool = False,
-                          prev_action: torch.Tensor | None = None) -> MixtureOfDiagNormals:
+                          prev_action: torch.Tensor | None = None, evidence: tuple | None = None) -> TorchDistribution:
         """``q(s_t | ...)`` from the step's pre-activation ``[B, H]`` and ``s_{t-1} [B, D]`` (``s_0`` and
-        ``start=True`` at ``t = 1``); ``prev_action [B]``: ``a_{t-1}``, which the model's move needs."""
+        ``start=True`` at ``t = 1``); ``prev_action [B]``: ``a_{t-1}``, which the model's move needs;
+        ``evidence``: the step's :meth:`evidence`, which ``emission="model"`` needs."""
         if self.config.combiner == "smoother":
-            return self._smoother_step(torch.tanh(pre_t), s_prev, start, prev_action=prev_action)
+            return self._smoother_step(torch.tanh(pre_t), s_prev, start, prev_action=prev_action, evidence=evidence)
         if self.config.combiner == "full":
             pre_t = pre_t + self.in_state(s_prev)
         delta, scales, logits = self._mixture_params(torch.tanh(pre_t), start=start)
@@ -213,15 +276,20 @@ class DelipGuide(nn.Module):
         return move[..., :D], sigma, self.message(hid)
 
     def _smoother_step(self, hid: torch.Tensor, s_prev: torch.Tensor, start: bool, parts: tuple | None = None,
-                       prev_action: torch.Tensor | None = None) -> MixtureOfDiagNormals:
+                       prev_action: torch.Tensor | None = None, evidence: tuple | None = None) -> TorchDistribution:
         """``q(s_t | s_{t-1})`` as the move ``N(s_{t-1} + delta, sigma)`` (``N(s_0, sigma_0)`` at ``t = 1``;
         with ``move="model"`` the model's transition and prior) times the backward message: per
         component the precision-weighted product, weighted by how well the move agrees with it. The
         exact conditional has this form for a Gaussian message. ``parts``: :meth:`_smoother_parts` of
-        ``hid``, if already computed."""
+        ``hid``, if already computed. With ``emission="model"``, the move times the emission and the
+        message on knots (:meth:`_tilted_step`)."""
         delta, sigma, (logits, m, v) = parts if parts is not None else self._smoother_parts(hid)
         if self.config.uses_model_move:
             pred, sigma = self._model_move(s_prev, prev_action, start)
+            if self.config.emission == "model":
+                if evidence is None:
+                    raise ValueError("emission='model' needs the step's evidence (see DelipGuide.evidence)")
+                return self._tilted_step(pred, sigma, (logits, m, v), evidence, start)
         elif start:
             pred = self.s0.expand_as(s_prev)
             sigma = torch.exp(self.start_log_scale).expand_as(s_prev)
@@ -288,12 +356,14 @@ class DelipGuide(nn.Module):
             elif self.config.combiner == "smoother":  # the heads for every step at once; the loop only multiplies
                 hid = torch.tanh(pre)
                 delta, sigma, (logits, m, v) = self._smoother_parts(hid)
+                maps = self.emission_maps()
                 for t in pyro.markov(range(T)):
                     move_t = (None, None) if delta is None else (delta[:, t], sigma[:, t])
                     parts = (*move_t, (logits[:, t], m[:, t], v[:, t]))
                     a_prev = actions[:, t - 1] if t > 0 else None
+                    ev = self.evidence(maps, observations, actions, rewards, t)
                     with poutine.scale(scale=annealing):
-                        s = pyro.sample(f"s_{t + 1}", self._smoother_step(hid[:, t], s, t == 0, parts, prev_action=a_prev))
+                        s = pyro.sample(f"s_{t + 1}", self._smoother_step(hid[:, t], s, t == 0, parts, prev_action=a_prev, evidence=ev))
                     states.append(s)
             else:
                 for t in pyro.markov(range(T)):
@@ -311,8 +381,10 @@ class DelipGuide(nn.Module):
         if self.config.combiner == "residual":
             return self._increments(pre).log_prob(states - prev).sum(-1)
         if self.config.combiner == "smoother":  # every step at once: the previous states are given
-            first = self.step_distribution(pre[:, 0], prev[:, 0], start=True).log_prob(states[:, 0])
-            rest = self.step_distribution(pre[:, 1:], prev[:, 1:], prev_action=actions[:, :-1])
+            maps = self.emission_maps()
+            ev0, ev = (self.evidence(maps, observations, actions, rewards, t) for t in (0, slice(1, None)))
+            first = self.step_distribution(pre[:, 0], prev[:, 0], start=True, evidence=ev0).log_prob(states[:, 0])
+            rest = self.step_distribution(pre[:, 1:], prev[:, 1:], prev_action=actions[:, :-1], evidence=ev)
             return first + rest.log_prob(states[:, 1:]).sum(-1)
         return sum(self.step_distribution(pre[:, t], prev[:, t], start=t == 0).log_prob(states[:, t]) for t in range(T))
 
@@ -326,8 +398,10 @@ class DelipGuide(nn.Module):
             return self._residual_trajectory(pre, sample=not mean)[0]
         s = self.s0.expand(B, -1)
         states = []
+        maps = self.emission_maps()
         for t in range(T):
-            d = self.step_distribution(pre[:, t], s, start=t == 0, prev_action=actions[:, t - 1] if t > 0 else None)
+            d = self.step_distribution(pre[:, t], s, start=t == 0, prev_action=actions[:, t - 1] if t > 0 else None,
+                                       evidence=self.evidence(maps, observations, actions, rewards, t))
             s = d.mean if mean else d.sample()
             states.append(s)
         return torch.stack(states, dim=1)

@@ -10,6 +10,8 @@ by ``model(...)``, so a planner can load and query a fitted model
 
 from __future__ import annotations
 
+import math
+
 import warnings
 from dataclasses import asdict, dataclass, field
 from typing import Literal
@@ -107,6 +109,21 @@ def clamped_scale(log_var: torch.Tensor, clamp_on: torch.Tensor | None, config: 
             clamped = log_var.clamp_min(value)
         log_var = clamp_on * clamped + (1 - clamp_on) * log_var
     return torch.exp(0.5 * log_var.clamp(config.min_log_var, config.max_log_var))
+
+
+def emission_at(maps: tuple[torch.Tensor, ...], idx: torch.Tensor, obs: torch.Tensor, act: torch.Tensor,
+                rew: torch.Tensor | None) -> torch.Tensor:
+    """``log p(o | s) + log p(r | s, a)`` at the points ``idx [..., W]`` of :meth:`DelipModel.emission_maps`
+    for one step's ``obs [..., K]``, ``act [...]``, ``rew [...]`` (None: no reward term) -> ``[..., W]`` float64."""
+    o_loc, o_scale, r_loc, r_scale = maps
+    o = obs.double().unsqueeze(-2)  # [..., 1, K]
+    z = (o - o_loc[idx]) / o_scale[idx]
+    out = -(0.5 * z.square() + o_scale[idx].log()).sum(-1) - obs.shape[-1] * 0.5 * math.log(2 * math.pi)
+    if rew is not None:
+        r_loc_a, r_scale_a = r_loc[act.unsqueeze(-1), idx], r_scale[act.unsqueeze(-1), idx]
+        u = (rew.double().unsqueeze(-1) - r_loc_a) / r_scale_a
+        out = out - 0.5 * u.square() - r_scale_a.log() - 0.5 * math.log(2 * math.pi)
+    return out
 
 
 def _mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
@@ -217,6 +234,15 @@ class DelipModel(nn.Module):
         """``s [n, D]``, ``a [n]`` long -> ``(loc [n], scale [n])`` of ``p(r | s, a)``."""
         out = self.reward(torch.cat([s / self.config.net_input_scale, F.one_hot(a, self.n_actions).to(s.dtype)], dim=-1))
         return out[..., 0], self.scale_from_log_var(out[..., 1], "reward")
+
+    @torch.no_grad()
+    def emission_maps(self, points: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The observation and reward distributions at the states ``points [G, D]``, float64 and held:
+        ``(o_loc [G, K], o_scale [G, K], r_loc [A, G], r_scale [A, G])`` (see :func:`emission_at`)."""
+        G, A = points.shape[0], self.n_actions
+        o_loc, o_scale = self.observation_params(points)
+        r_loc, r_scale = self.reward_params(points.repeat(A, 1), torch.arange(A, device=points.device).repeat_interleave(G))
+        return o_loc.double(), o_scale.double(), r_loc.view(A, G).double(), r_scale.view(A, G).double()
 
     @torch.no_grad()
     def simulate(self, actions: torch.Tensor, with_rewards: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:

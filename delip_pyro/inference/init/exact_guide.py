@@ -36,9 +36,10 @@ class GridPosterior:
     """The exact posterior of ``model`` on a grid for episodes ``obs [N, T, K]``, ``act [N, T]``,
     ``rew [N, T]`` or None: filtering distributions and backward messages, ``[N, T, G]`` each
     (float32), computed in chunks of ``chunk`` episodes; the model's latent beyond the first
-    coordinate is read at the prior's mean."""
+    coordinate is read at the prior's mean. ``include_step=False``: the messages of the rest of the
+    episode alone (for a guide that puts the model's emission into its steps)."""
 
-    def __init__(self, model, obs, act, rew, points: int = 241, chunk: int = 500):
+    def __init__(self, model, obs, act, rew, points: int = 241, chunk: int = 500, include_step: bool = True):
         self.grid = latent_grid(model, points)
         self.act = act
         alphas, messages = [], []
@@ -47,7 +48,7 @@ class GridPosterior:
                 sl = slice(i, i + chunk)
                 log_p0, P, log_e = model_on_grid(model, self.grid, obs[sl].double(), act[sl], None if rew is None else rew[sl].double())
                 alphas.append(forward(log_p0, P, log_e, act[sl])[1].float())
-                messages.append(backward_messages(P, log_e, act[sl]).float())
+                messages.append(backward_messages(P, log_e, act[sl], include_step).float())
         self.P = P.float()
         self.alpha, self.messages = torch.cat(alphas), torch.cat(messages)
 
