@@ -69,13 +69,14 @@ def step_kls(model, guide, obs, act, rew, grid, n_window: int = 321, half_width_
     x1 = torch.linspace(float(grid[0]), float(grid[-1]), 4001).expand(B, -1)
     loc0, scale0 = model.prior_params()
     logp = torch.distributions.Normal(loc0[0], scale0[0]).log_prob(x1) + emission_log_density(model, x1, obs[:, 0], act[:, 0], rew[:, 0]) + interp_log(grid.float(), log_rest[:, 0], x1)
-    q1 = guide.step_distribution(pre[:, 0], guide.s0.expand(B, -1), start=True)
+    maps = guide.emission_maps()  # None unless the guide holds the model's emission
+    q1 = guide.step_distribution(pre[:, 0], guide.s0.expand(B, -1), start=True, evidence=guide.evidence(maps, obs, act, rew, 0))
     logq = q1.log_prob(x1.T[..., None]).T
     kl[:, 0] = _kl_on_points(logq, logp, x1)
     # t >= 2: a window around the model's move from the guide's s_{t-1}
     a_prev = act[:, :-1]
     loc, scale = model.transition_params(prev.reshape(-1, 1), a_prev.reshape(-1))
-    q = guide.step_distribution(pre[:, 1:], states[:, :-1], prev_action=a_prev)
+    q = guide.step_distribution(pre[:, 1:], states[:, :-1], prev_action=a_prev, evidence=guide.evidence(maps, obs, act, rew, slice(1, None)))
     # the window spans the move and q, each to half_width_sd of its sd
     q_mean, q_sd = q.mean.reshape(-1, 1), q.variance.sqrt().reshape(-1, 1)
     lo = torch.minimum(loc - half_width_sd * scale, q_mean - half_width_sd * q_sd)

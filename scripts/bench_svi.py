@@ -1,6 +1,6 @@
 """Seconds per SVI step (batch 100, T = 100) and per epoch over 8,000 episodes, Trace vs JitTrace ELBO.
 
-    flock /tmp/delip-bench.lock python scripts/bench_svi.py [--steps 20] [--threads 1] [--combiner residual full] [--move learned model]
+    flock /tmp/delip-bench.lock python scripts/bench_svi.py [--steps 20] [--threads 1] [--combiner residual full] [--move learned model] [--emission learned model]
 
 An epoch is measured directly (one pass of balanced mini-batches over 8,000 episodes) unless
 --no-epoch. JIT runs under ``torch.jit.optimized_execution(False)`` (the default executor spent
@@ -24,10 +24,11 @@ from delip_pyro.inference.loading import build
 from delip_pyro.inference.model import ModelConfig
 
 
-def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoch: bool, seed: int, move: str = "learned") -> dict:
+def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoch: bool, seed: int, move: str = "learned",
+          emission: str = "learned") -> dict:
     torch.manual_seed(seed)
     pyro.clear_param_store()
-    model, guide = build(ModelConfig(latent_dim=latent_dim), GuideConfig(combiner=combiner, move=move))
+    model, guide = build(ModelConfig(latent_dim=latent_dim), GuideConfig(combiner=combiner, move=move, emission=emission))
     model.set_variance_clamp(True)
     guide.set_variance_clamp(True)
     obs, act, rew = data_tensors(data)
@@ -57,7 +58,7 @@ def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoc
         for _ in range(steps):
             step()
         per_step = (time.perf_counter() - t0) / steps
-        out = {"elbo": elbo_name, "combiner": combiner, "move": move, "latent_dim": latent_dim, "first_step_s": round(first, 3), "s_per_step": round(per_step, 4)}
+        out = {"elbo": elbo_name, "combiner": combiner, "move": move, "emission": emission, "latent_dim": latent_dim, "first_step_s": round(first, 3), "s_per_step": round(per_step, 4)}
         if epoch:
             t0 = time.perf_counter()
             for _ in range(len(sampler)):
@@ -75,6 +76,8 @@ def main(argv=None) -> int:
     p.add_argument("--latent-dim", type=int, default=1)
     p.add_argument("--combiner", nargs="+", default=["residual", "full"], choices=["residual", "full", "smoother"])
     p.add_argument("--move", nargs="+", default=["learned"], choices=["learned", "model"], help="the smoother's move (GuideConfig.move)")
+    p.add_argument("--emission", nargs="+", default=["learned"], choices=["learned", "model"],
+                   help="the smoother's emission (GuideConfig.emission; 'model' needs --move model)")
     p.add_argument("--elbo", nargs="+", default=["trace", "jit"], choices=["trace", "jit"])
     p.add_argument("--no-epoch", action="store_true", help="skip the full-epoch measurement")
     p.add_argument("--seed", type=int, default=0)
@@ -86,15 +89,18 @@ def main(argv=None) -> int:
     data = collect_random(args.episodes, seed=args.seed)
     rows = []
     print(f"batch 100, T = {data.n_steps}, {args.threads} thread(s), {args.episodes} episodes per epoch")
-    runs = [(c, m) for c in args.combiner for m in (args.move if c == "smoother" else ["learned"])]
-    if "jit" in args.elbo and ("smoother", "model") in runs:
+    runs = [(c, m, e) for c in args.combiner for m in (args.move if c == "smoother" else ["learned"])
+            for e in (args.emission if (c, m) == ("smoother", "model") else ["learned"])]
+    if "model" in args.emission and not any(e == "model" for _, _, e in runs):
+        p.error("--emission model needs --combiner smoother and --move model")
+    if "jit" in args.elbo and any(m == "model" for c, m, _ in runs if c == "smoother"):
         p.error("--elbo jit cannot trace the model's move (--move model); pass --elbo trace with it")
-    for combiner, move in runs:
+    for combiner, move, emission in runs:
         for elbo in args.elbo:
-            r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed, move)
+            r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed, move, emission)
             rows.append(r)
             print(
-                f"{combiner:9s} {move:7s} {elbo:6s} {r['s_per_step']:.4f} s/step (first step {r['first_step_s']:.2f} s)"
+                f"{combiner:9s} {move:7s} {emission:7s} {elbo:6s} {r['s_per_step']:.4f} s/step (first step {r['first_step_s']:.2f} s)"
                 + (f", {r['s_per_epoch_8000']:.1f} s/epoch ({r['steps_per_epoch']} steps)" if "s_per_epoch_8000" in r else ""),
                 flush=True,
             )

@@ -56,6 +56,8 @@ def test_draws_follow_the_cdf_and_the_mean_even_past_a_steep_step():
     g, p, h = _grid_density(d)
     assert float(s.mean()) == pytest.approx(float((g * p).sum() * h), abs=0.005)
     assert float(d.mean[0]) == pytest.approx(float((g * p).sum() * h), abs=1e-5)
+    mean = float((g * p).sum() * h)
+    assert float(d.variance[0]) == pytest.approx(float(((g - mean) ** 2 * p).sum() * h), rel=1e-4)
     for v in (0.45, 0.6, 1.0):
         assert float((s <= v).double().mean()) == pytest.approx(float(d.cdf_of(torch.tensor([v], dtype=torch.float64))[0]), abs=0.005)
 

@@ -35,14 +35,16 @@ def _log_ndtri(log_p: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, steps: i
     """``z`` in ``[lo, hi]`` with ``log Phi(z) = log_p``: ``ndtri`` where ``exp(log_p)`` is representable, then
     Newton's steps on ``log Phi``, which is concave, so that they climb to the root from the left (from
     ``lo`` where ``p`` underflows: the far tails that a steep tilt samples)."""
-    z0 = torch.special.ndtri(log_p.exp())
-    z = torch.where(torch.isfinite(z0), z0, lo)
-    z = torch.minimum(torch.maximum(z, lo), hi)
-    for _ in range(steps):
-        log_cdf = torch.special.log_ndtr(z)
-        step = (log_cdf - log_p) * torch.exp(log_cdf + 0.5 * z**2 + _LOG_SQRT_2PI)  # f / f', f' = phi / Phi
-        z = torch.minimum(torch.maximum(z - step, lo), hi)
-    return z
+    z = torch.special.ndtri(log_p.exp())
+    far = ~torch.isfinite(z) | (log_p < -600)  # where exp(log_p) underflows or nearly so
+    if bool(far.any()):
+        zf, lf, lo_f, hi_f = lo[far], log_p[far], lo[far], hi[far]
+        for _ in range(steps):
+            log_cdf = torch.special.log_ndtr(zf)
+            step = (log_cdf - lf) * torch.exp(log_cdf + 0.5 * zf**2 + _LOG_SQRT_2PI)  # f / f', f' = phi / Phi
+            zf = torch.minimum(torch.maximum(zf - step, lo_f), hi_f)
+        z = z.masked_scatter(far, zf)
+    return torch.minimum(torch.maximum(z, lo), hi)
 
 
 def _at(a: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
@@ -145,17 +147,27 @@ class TiltedNormal(TorchDistribution):
         pdf = self.log_prob(s.unsqueeze(-1)).double().exp().detach().clamp_min(1e-30)
         return (s - (cdf - cdf.detach()) / pdf).to(self.loc.dtype).unsqueeze(-1)
 
-    @property
-    def mean(self) -> torch.Tensor:
+    def _moments(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``E[s]`` and ``E[s^2]`` ``[..., 1]`` (float64), from each segment's truncated Gaussian."""
         w = torch.softmax(self._log_mass, -1)
         sig = self.scale.double()
         log_d = log_ndtr_diff(self._alpha, self._beta)
+        pa = torch.exp(-0.5 * self._alpha**2 - _LOG_SQRT_2PI - log_d)  # phi(alpha) / (Phi(beta) - Phi(alpha))
+        pb = torch.exp(-0.5 * self._beta**2 - _LOG_SQRT_2PI - log_d)
+        z1 = pa - pb  # E[z] on the segment
+        z2 = 1 + self._alpha * pa - self._beta * pb  # E[z^2]
+        m1 = (w * (self._mean + sig * z1)).sum(-1, keepdim=True)
+        m2 = (w * (self._mean**2 + 2 * self._mean * sig * z1 + sig**2 * z2)).sum(-1, keepdim=True)
+        return m1, m2
 
-        def log_phi(z):
-            return -0.5 * z**2 - _LOG_SQRT_2PI
+    @property
+    def mean(self) -> torch.Tensor:
+        return self._moments()[0].to(self.loc.dtype)
 
-        shift = torch.exp(log_phi(self._alpha) - log_d) - torch.exp(log_phi(self._beta) - log_d)
-        return (w * (self._mean + sig * shift)).sum(-1, keepdim=True).to(self.loc.dtype)
+    @property
+    def variance(self) -> torch.Tensor:
+        m1, m2 = self._moments()
+        return (m2 - m1**2).clamp_min(0).to(self.loc.dtype)
 
     def expand(self, batch_shape, _instance=None):
         batch_shape = torch.Size(batch_shape)
