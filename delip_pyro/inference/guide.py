@@ -177,10 +177,7 @@ class DelipGuide(nn.Module):
             i0 = (torch.round((pred[..., 0].detach().double() - x[0]) / h).long() - W // 2).clamp(0, G - W)
             idx = i0.unsqueeze(-1) + torch.arange(W, device=i0.device)
         knots = x[idx]
-        logits, m, v = message
-        k = knots.to(m.dtype).unsqueeze(-1)  # [..., W, 1] against the components [..., 1, K]
-        log_pdf = -0.5 * ((k - m[..., 0].unsqueeze(-2)) ** 2 / v[..., 0].unsqueeze(-2) + torch.log(2 * math.pi * v[..., 0].unsqueeze(-2)))
-        log_msg = torch.logsumexp(torch.log_softmax(logits, -1).unsqueeze(-2) + log_pdf, -1)
+        log_msg = _message_log_density(*message, knots.to(message[1].dtype))
         return TiltedNormal(pred, sigma, knots, emission_at(evidence[0], idx, *evidence[1:]) + log_msg.double())
 
     def _mixture_heads(self, H: int, K: int, D: int) -> None:
@@ -306,11 +303,7 @@ class DelipGuide(nn.Module):
         from an exact grid smoother's (``points [B, T, S]``) or its whole grid (``points [G]``)."""
         hid = torch.tanh(self._pre_activations(observations, actions, rewards))
         logits, m, v = self.message(hid)
-        m0, v0 = m[..., 0, None], v[..., 0, None]  # [B, T, K, 1]
-        x = points.to(m.dtype).unsqueeze(-2) if points.dim() > 1 else points.to(m.dtype)
-        log_pdf = -0.5 * ((x - m0) ** 2 / v0 + torch.log(2 * math.pi * v0))  # [B, T, K, S]
-        mix = torch.logsumexp(torch.log_softmax(logits, -1)[..., None] + log_pdf, dim=-2)
-        return -(weights * mix).sum(-1)
+        return -(weights * _message_log_density(logits, m, v, points.to(m.dtype))).sum(-1)
 
     def _residual_trajectory(self, pre: torch.Tensor, sample: bool = True):
         """Residual combiner, all steps at once: states ``[B, T, D]``, ``log q`` per step ``[B, T]``
@@ -405,6 +398,15 @@ class DelipGuide(nn.Module):
             s = d.mean if mean else d.sample()
             states.append(s)
         return torch.stack(states, dim=1)
+
+
+def _message_log_density(logits: torch.Tensor, m: torch.Tensor, v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """The message mixture ``(logits [..., K], means and variances [..., K, D])``'s log-density in its
+    first coordinate at the points ``x [..., S]`` (or ``[S]``, shared) -> ``[..., S]``."""
+    m0, v0 = m[..., 0, None], v[..., 0, None]  # [..., K, 1] against the points [..., 1, S]
+    x = x.unsqueeze(-2) if x.dim() > 1 else x
+    log_pdf = -0.5 * ((x - m0) ** 2 / v0 + torch.log(2 * math.pi * v0))
+    return torch.logsumexp(torch.log_softmax(logits, -1)[..., None] + log_pdf, dim=-2)
 
 
 class _Drawn(TorchDistribution):
