@@ -8,7 +8,9 @@ and the action ``a_{t-1}`` that led to ``s_t`` to a K-component (4) Gaussian mix
 Three combiners:
 - ``"smoother"`` (default): ``q(s_t | s_{t-1})`` is a move times a K-component Gaussian backward
   message read from the summary, the exact conditional's form; the move is the model's own prior
-  and transition (``move="model"``, default) or a head of the guide (``move="learned"``).
+  and transition (``move="model"``, default) or a head of the guide (``move="learned"``). With
+  ``emission="model"`` the model's own emission of the step joins the move on knots, and the
+  message carries only the rest of the episode (:mod:`.tilted`).
 - ``"residual"``: ``q(s_t | s_{t-1}, ...) = sum_k w_k N(s_{t-1} + delta_k, sigma_k)`` with
   ``w, delta, sigma`` read from the summary alone. The increments are then independent given the
   data, so a whole trajectory is one vectorised mixture draw and a cumulative sum: no Python loop
