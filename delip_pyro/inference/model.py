@@ -117,8 +117,9 @@ def emission_at(maps: tuple[torch.Tensor, ...], idx: torch.Tensor, obs: torch.Te
     for one step's ``obs [..., K]``, ``act [...]``, ``rew [...]`` (None: no reward term) -> ``[..., W]`` float64."""
     o_loc, o_scale, r_loc, r_scale = maps
     o = obs.double().unsqueeze(-2)  # [..., 1, K]
-    z = (o - o_loc[idx]) / o_scale[idx]
-    out = -(0.5 * z.square() + o_scale[idx].log()).sum(-1) - obs.shape[-1] * 0.5 * math.log(2 * math.pi)
+    scale = o_scale[idx]
+    z = (o - o_loc[idx]) / scale
+    out = -(0.5 * z.square() + scale.log()).sum(-1) - obs.shape[-1] * 0.5 * math.log(2 * math.pi)
     if rew is not None:
         r_loc_a, r_scale_a = r_loc[act.unsqueeze(-1), idx], r_scale[act.unsqueeze(-1), idx]
         u = (rew.double().unsqueeze(-1) - r_loc_a) / r_scale_a

@@ -108,15 +108,21 @@ class TiltedNormal(TorchDistribution):
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
         v = value.double()[..., 0]
+        return self._log_prob_in(v, self._segment_of(v)).to(self.loc.dtype)
+
+    def _log_prob_in(self, v: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
+        """``log q(v)`` ``[...]`` (float64) of values ``v [...]`` in segments ``j [...]``."""
         mu, sig = self.loc.double()[..., 0], self.scale.double()[..., 0]
-        j = self._segment_of(v)
         log_n = -0.5 * ((v - mu) / sig) ** 2 - torch.log(sig) - _LOG_SQRT_2PI
-        return (log_n + self._tilt_at(v, j) - self._log_z).to(self.loc.dtype)
+        return log_n + self._tilt_at(v, j) - self._log_z
 
     def cdf_of(self, v: torch.Tensor) -> torch.Tensor:
         """``F(v)`` ``[...]`` of values ``v [...]``, differentiable in the parameters."""
         v = v.double()
-        j = self._segment_of(v)
+        return self._cdf_in(v, self._segment_of(v))
+
+    def _cdf_in(self, v: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
+        """``F(v)`` ``[...]`` (float64) of values ``v [...]`` in segments ``j [...]``."""
         w = torch.softmax(self._log_mass, -1)
         below = torch.cumsum(w, -1) - w  # mass of the segments left of each one
         z = (v - _at(self._mean, j)) / self.scale.double()[..., 0]
@@ -136,15 +142,17 @@ class TiltedNormal(TorchDistribution):
             log_u = torch.log(torch.rand(shape, dtype=torch.float64, device=mean.device).clamp_min(1e-300))
             # Phi(lo) + u (Phi(hi) - Phi(lo)), in logs
             log_p = torch.logaddexp(log_lo, log_u + log_ndtr_diff(lo, hi))
-            z = torch.where(upper, -_log_ndtri(log_p, lo, hi), _log_ndtri(log_p, lo, hi))
+            z = _log_ndtri(log_p, lo, hi)
+            z = torch.where(upper, -z, z)
             s = mean + self.scale.double().expand(shape + (1,))[..., 0] * z
             s = torch.minimum(torch.maximum(s, _at(self._lo, j)), _at(self._hi, j))
             return s.to(self.loc.dtype).unsqueeze(-1)
 
     def rsample(self, sample_shape=torch.Size()) -> torch.Tensor:
         s = self.sample(sample_shape)[..., 0].double()
-        cdf = self.cdf_of(s)
-        pdf = self.log_prob(s.unsqueeze(-1)).double().exp().detach().clamp_min(1e-30)
+        j = self._segment_of(s)
+        cdf = self._cdf_in(s, j)
+        pdf = self._log_prob_in(s, j).exp().detach().clamp_min(1e-30)
         return (s - (cdf - cdf.detach()) / pdf).to(self.loc.dtype).unsqueeze(-1)
 
     def _moments(self) -> tuple[torch.Tensor, torch.Tensor]:
