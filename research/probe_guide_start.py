@@ -20,7 +20,7 @@ import torch
 
 from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model
-from delip_pyro.envs import DoorsConfig
+from delip_pyro.envs import LAYOUTS, layout
 from delip_pyro.inference.guide import DelipGuide
 from delip_pyro.inference.init.exact_guide import GridPosterior, fit_guide_to_posterior
 from delip_pyro.inference.loading import load_model_and_guide
@@ -42,11 +42,11 @@ def main(argv=None) -> int:
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=sorted(VARIANTS))
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--episodes", type=int, default=2000)
-    p.add_argument("--layout", choices=("task", "second"), default="task")
+    p.add_argument("--layout", choices=sorted(LAYOUTS), default="task")
     args = p.parse_args(argv)
     warnings.filterwarnings("ignore")
     torch.set_num_threads(1)
-    env = DoorsConfig() if args.layout == "task" else DoorsConfig(doors=(-9.0, -2.0, 5.0, 10.0), goal_door=3)
+    env = layout(args.layout)
     data = collect_random(args.episodes, seed=args.seed, config=env)
     held = collect_random(300, seed=HELDOUT_SEED_OFFSET + args.seed, config=env)
     model, saved_guide, _ = load_model_and_guide(args.start)

@@ -23,7 +23,7 @@ from pyro.optim import ClippedAdam
 
 from delip_pyro.data import collect_random
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model
-from delip_pyro.envs import DoorsConfig
+from delip_pyro.envs import LAYOUTS, layout
 from delip_pyro.inference.init.grid_em import GridEMConfig
 from delip_pyro.inference.loading import load_model_and_guide
 from delip_pyro.inference.training import TrainConfig, Trainer
@@ -71,6 +71,11 @@ VARIANTS = {
     # the bounded transition's box moved from the grid's edges (+-20) to +-16, just beyond the wall
     # signals' edges (+-14.8 on the saved starts; the best held-out likelihood of a scan)
     "box16": {"box": 16.0},
+    # the transition's log-variance set to the clamp the start ran under (-5, sd 0.08) instead of its
+    # initial -3 (sd 0.22), which joint SVI otherwise uses from its first step while the transition is
+    # held; then held (as the default) or free
+    "tr_logvar-5": {"transition_log_var": -5.0},
+    "tr_logvar-5_free": {"transition_log_var": -5.0, "freeze_transition_epochs": 0},
 }
 
 
@@ -170,10 +175,10 @@ def main(argv=None) -> int:
     p.add_argument("--variants", nargs="+", default=["joint", "clamp_all", "lr1e-3", "iwae4"], choices=sorted(VARIANTS))
     p.add_argument("--epochs", type=int, default=2)
     p.add_argument("--out", default="runs/drift")
-    p.add_argument("--layout", choices=("task", "second"), default="task", help="the task's doors, or doors at -9, -2, 5, 10 with the goal at index 3")
+    p.add_argument("--layout", choices=sorted(LAYOUTS), default="task", help="the task's doors, or doors at -9, -2, 5, 10 with the goal at index 3")
     p.add_argument("--grid", default="{}", help="JSON of GridEMConfig overrides (the start)")
     args = p.parse_args(argv)
-    env = DoorsConfig() if args.layout == "task" else DoorsConfig(doors=(-9.0, -2.0, 5.0, 10.0), goal_door=3)
+    env = layout(args.layout)
     grid = GridEMConfig(**json.loads(args.grid))
     warnings.filterwarnings("ignore")
     out = Path(args.out) / f"s{args.seed}"
@@ -189,7 +194,7 @@ def main(argv=None) -> int:
         ck = out / f"{v}.pt"
         shutil.copy(start, ck)
         train = dict(VARIANTS[v])
-        if {"model", "guide", "box"} & train.keys():  # the start changed in the copy: a clamp, the guide's move, the box
+        if {"model", "guide", "box", "transition_log_var"} & train.keys():  # the start changed in the copy: a clamp, the guide's move, the box
             saved = torch.load(ck, weights_only=False)
             for part in ("model", "guide"):
                 saved[f"{part}_config"].update(train.pop(part, {}))
@@ -197,6 +202,8 @@ def main(argv=None) -> int:
                 b = train.pop("box")
                 saved["model_state"]["transition.low"].fill_(-b)
                 saved["model_state"]["transition.high"].fill_(b)
+            if "transition_log_var" in train:
+                saved["model_state"]["transition.log_var"].fill_(train.pop("transition_log_var"))
             torch.save(saved, ck)
         trainer = Trainer
         if "model_lr_decay" in train:

@@ -18,11 +18,10 @@ import torch
 
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
-from delip_pyro.envs import DoorsConfig, DoorsPOMDP
+from delip_pyro.envs import LAYOUTS, DoorsConfig, DoorsPOMDP
 from delip_pyro.inference.init.grid_em import GridEMConfig, emission_log_density
 from delip_pyro.inference.init.grid_hmm import move_matrices, resolvable_scale, smooth
 
-LAYOUTS = {"task": DoorsConfig(), "second": DoorsConfig(doors=(-9.0, -2.0, 5.0, 10.0), goal_door=3)}
 
 
 def true_posterior_r2(env: DoorsConfig, episodes: int, seed: int, rewards: bool) -> float:
@@ -49,9 +48,9 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[10000, 10001, 10002])
     p.add_argument("--episodes", type=int, default=300)
     args = p.parse_args(argv)
-    for layout, env in LAYOUTS.items():
+    for name, env in LAYOUTS.items():
         for seed in args.seeds:
-            row = {"layout": layout, "seed": seed, "episodes": args.episodes, "version": __version__}
+            row = {"layout": name, "seed": seed, "episodes": args.episodes, "version": __version__}
             for rewards in (False, True):
                 row["r2_with_rewards" if rewards else "r2_observations_only"] = round(true_posterior_r2(env, args.episodes, seed, rewards), 3)
             print(json.dumps(row), flush=True)

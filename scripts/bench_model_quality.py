@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from delip_pyro.data import collect_random
-from delip_pyro.envs import DoorsConfig
+from delip_pyro.envs import LAYOUTS, layout
 from delip_pyro.diagnostics.plots import plot_diagnostic
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model
 from delip_pyro.inference.guide import GuideConfig
@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--episodes", type=int, default=8000)
     p.add_argument("--budget-s", type=float, default=0.0, help="training wall-clock budget per seed (default 0: delip train's own step limit)")
-    p.add_argument("--layout", choices=("task", "second"), default="task", help="the task's doors, or doors at -9, -2, 5, 10 with the goal at index 3")
+    p.add_argument("--layout", choices=sorted(LAYOUTS), default="task", help="the task's doors, or doors at -9, -2, 5, 10 with the goal at index 3")
     p.add_argument("--out", default="runs/quality", help="folder for checkpoints and results")
     p.add_argument("--train", default="{}", help="JSON of TrainConfig overrides")
     p.add_argument("--model", default="{}", help="JSON of ModelConfig overrides")
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     # a wall-clock budget, if given, replaces the step limit (unless --train sets one)
     budget = {"time_budget_s": args.budget_s, "max_steps": 0} if args.budget_s else {}
     tc = TrainConfig(**{**budget, **json.loads(args.train)})
-    env = DoorsConfig() if args.layout == "task" else DoorsConfig(doors=(-9.0, -2.0, 5.0, 10.0), goal_door=3)
+    env = layout(args.layout)
     mc, gc = ModelConfig(**json.loads(args.model)), GuideConfig(**json.loads(args.guide))
     ic, grc = InitConfig(**json.loads(args.init)), GridEMConfig(**json.loads(args.grid))
     rows = []

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from delip_pyro.envs import LEFT, OPEN, RIGHT, DoorsConfig, DoorsPOMDP
+from delip_pyro.envs import LAYOUTS, LEFT, OPEN, RIGHT, DoorsConfig, DoorsPOMDP, layout
 
 P = DoorsPOMDP()
 
@@ -221,3 +221,12 @@ def test_config_round_trip_and_door_sorting():
     c = DoorsConfig(doors=(12, -12, 6, -6), motion_noise=0.2)
     assert c.doors == (-12.0, -6.0, 6.0, 12.0)
     assert DoorsConfig.from_dict(c.to_dict()) == c
+
+
+def test_named_layouts_are_the_task_and_the_second_one():
+    assert layout("task") == DoorsConfig()
+    second = layout("second")
+    assert second.doors == (-9.0, -2.0, 5.0, 10.0) and second.goal_position == 10.0
+    assert set(LAYOUTS) == {"task", "second"}
+    with pytest.raises(ValueError, match="layout must be one of \\['second', 'task'\\], got 'third'"):
+        layout("third")

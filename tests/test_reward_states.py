@@ -188,12 +188,12 @@ def test_a_compiled_elbo_fits_at_the_paths_redrawn_since_it_was_traced(pretraine
 
 def test_rewards_only_refuses_a_start_that_is_not_a_reward_free_model_of_its_environment(pretrained, tmp_path, capsys):
     from delip_pyro.cli import main
-    from delip_pyro.envs import DoorsConfig
+    from delip_pyro.envs import DoorsConfig, layout
     from delip_pyro.errors import TrainingError
 
     path, _ = pretrained
     cfg = TrainConfig(mode="rewards-only", max_epochs=1, batch_size=10)
-    other = collect_random(20, seed=1, n_steps=20, config=DoorsConfig(doors=(-9.0, -2.0, 5.0, 10.0), goal_door=3))
+    other = collect_random(20, seed=1, n_steps=20, config=layout("second"))
     with pytest.raises(TrainingError, match=f"{path}: was pretrained on another environment \\(doors "):
         Trainer(other, tmp_path / "a.pt", seed=0, config=cfg, pretrained=path, progress=False)
     # a moved goal is the same environment with other rewards: accepted

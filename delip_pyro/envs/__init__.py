@@ -9,9 +9,11 @@ from .doors import (
     OBS_DIM,
     OPEN,
     RIGHT,
+    LAYOUTS,
     SIGNAL_NAMES,
     DoorsConfig,
     DoorsPOMDP,
+    layout,
 )
 from .gym_env import RobotDoorsEnv
 
@@ -23,6 +25,7 @@ if ENV_ID not in gym.registry:
 __all__ = [
     "ACTION_NAMES",
     "ENV_ID",
+    "LAYOUTS",
     "LEFT",
     "N_ACTIONS",
     "OBS_DIM",
@@ -32,4 +35,5 @@ __all__ = [
     "DoorsConfig",
     "DoorsPOMDP",
     "RobotDoorsEnv",
+    "layout",
 ]

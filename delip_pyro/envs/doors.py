@@ -86,6 +86,18 @@ class DoorsConfig:
         return cls(**d)
 
 
+# Named layouts: the task's own, and a second one the defaults were never tuned on (doors at -9, -2,
+# 5 and 10, the goal at 10), which benchmarks and probes check the defaults against
+LAYOUTS = {"task": DoorsConfig(), "second": DoorsConfig(doors=(-9.0, -2.0, 5.0, 10.0), goal_door=3)}
+
+
+def layout(name: str) -> DoorsConfig:
+    """The named layout ``name`` (a key of :data:`LAYOUTS`), with one clear error for any other name."""
+    if name not in LAYOUTS:
+        raise ValueError(f"layout must be one of {sorted(LAYOUTS)}, got {name!r}")
+    return LAYOUTS[name]
+
+
 @dataclass(frozen=True)
 class DoorsPOMDP:
     """Vectorised robot-doors dynamics: positions ``x`` are float arrays of shape ``[n]``."""
