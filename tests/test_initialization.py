@@ -48,6 +48,10 @@ def test_set_transition_uses_the_moves_on_the_first_coordinate():
     assert torch.allclose(loc, torch.tensor([[3.9, 2.0], [1.9, 2.0], [3.05, 2.0]]))
     with pytest.raises(InitializationError, match="needs the linear or bounded transition"):
         set_transition(DelipModel(ModelConfig(transition="gated")), (1.0, -1.0, 0.0))
+    set_transition(model, (0.9, -1.1, 0.05), log_var=-5.0)  # every action's variance, as the start's clamp
+    assert torch.equal(model.transition.log_var, torch.full((3, 2), -5.0))
+    with pytest.raises(InitializationError, match="init transition_log_var -12.0 is outside the model's bounds \\[-9.0, 6.0\\]"):
+        set_transition(model, (0.9, -1.1, 0.05), log_var=-12.0)
 
 
 def test_init_config_rejects_bad_values():
@@ -57,6 +61,8 @@ def test_init_config_rejects_bad_values():
         InitConfig(episodes=0)
     with pytest.raises(InitializationError, match="init exact_targets must be 'auto', 'paths\\+messages' or 'messages'"):
         InitConfig(exact_targets="paths")
+    with pytest.raises(InitializationError, match="init transition_log_var must be a finite number or None"):
+        InitConfig(transition_log_var=float("nan"))
 
 
 def test_the_exact_start_fits_the_messages_alone_for_the_models_move():
@@ -88,8 +94,9 @@ def test_trainer_starts_from_the_grid_fit_and_resumes_without_refitting(data, tm
     assert report["method"] == "grid-em" and report["episodes"] == 400 and report["landmark_distance"] is not None
     # the landmarks were found in the data: the two wall signals
     assert report["landmarks"] == [0, 1] and report["landmark_search"]["source"] == "found"
-    # the transition is the grid's moves, the clock includes the start
+    # the transition is the grid's moves, with its initial variance; the clock includes the start
     assert torch.allclose(tr.model.transition.offset[:, 0], torch.tensor(report["moves"]), atol=1e-4)
+    assert torch.equal(tr.model.transition.log_var, torch.full((3, 1), -3.0))
     assert tr.elapsed_s == pytest.approx(report["seconds_total"]) and tr.elapsed_s > 0
     summary = tr.run()
     assert summary["init"] == report and summary["seconds_per_step"] < tr.elapsed_s / summary["steps"]

@@ -12,6 +12,7 @@ trains model and guide together (docs/findings.md#does-joint-svi-keep-the-model)
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass
 from typing import Callable, Literal
@@ -54,6 +55,10 @@ class InitConfig:
     # alone; "auto": the messages alone for a guide whose move is the model's (it cannot widen its
     # steps to the grid's jittered paths; docs/findings.md#the-models-move-in-the-guide), else both
     exact_targets: Literal["auto", "paths+messages", "messages"] = "auto"
+    # the (linear or bounded) transition's log-variance after a grid-em start. None: left at its
+    # initial value (-3, sd 0.22), which joint SVI uses once the start's clamp (sd 0.08) lifts; a
+    # number sets it, e.g. the clamp the start ran under (docs/findings.md#the-transitions-variance-after-the-start)
+    transition_log_var: float | None = None
 
     def __post_init__(self) -> None:
         if self.method not in ("random", "grid-em"):
@@ -72,6 +77,8 @@ class InitConfig:
         for name in ("regress_lr", "guide_lr"):
             if not getattr(self, name) > 0:
                 raise InitializationError(f"init {name} must be > 0, got {getattr(self, name)}")
+        if self.transition_log_var is not None and not math.isfinite(self.transition_log_var):
+            raise InitializationError(f"init transition_log_var must be a finite number or None, got {self.transition_log_var!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -136,12 +143,21 @@ def regress_maps(model: DelipModel, fit: GridFit, config: InitConfig, seed: int 
     return {"observation_rmse": o_err, "reward_rmse": r_err}
 
 
-def set_transition(model: DelipModel, moves: tuple[float, ...], bound: float | None = None) -> None:
+def _check_log_var(model: DelipModel, log_var: float | None) -> None:
+    """Refuse a transition log-variance outside the model's always-on bounds."""
+    if log_var is not None and not model.config.min_log_var <= log_var <= model.config.max_log_var:
+        raise InitializationError(f"init transition_log_var {log_var} is outside the model's bounds "
+                                  f"[{model.config.min_log_var}, {model.config.max_log_var}]")
+
+
+def set_transition(model: DelipModel, moves: tuple[float, ...], bound: float | None = None, log_var: float | None = None) -> None:
     """The linear transition as the grid's moves: identity in the state, action ``a`` shifting the
     first coordinate by ``moves[a]``, the other coordinates not at all; a bounded one also takes the
-    grid's edges ``+-bound`` as its walls (the grid EM's moves stop there)."""
+    grid's edges ``+-bound`` as its walls (the grid EM's moves stop there). ``log_var``, if given,
+    becomes every action's log-variance."""
     if model.config.transition not in ("linear", "bounded"):
         raise InitializationError(f"the grid-em start needs the linear or bounded transition, not {model.config.transition!r}")
+    _check_log_var(model, log_var)
     with torch.no_grad():
         tr = model.transition
         tr.A.copy_(torch.eye(model.latent_dim))
@@ -149,6 +165,8 @@ def set_transition(model: DelipModel, moves: tuple[float, ...], bound: float | N
         tr.offset[:, 0] = torch.as_tensor(moves, dtype=tr.offset.dtype)
         if tr.bounded and bound is not None:
             tr.low[0], tr.high[0] = -bound, bound
+        if log_var is not None:
+            tr.log_var.fill_(log_var)
 
 
 def initialize_from_grid_em(
@@ -167,6 +185,7 @@ def initialize_from_grid_em(
     ``rewards [N, T]`` or None (the first ``config.episodes``). The model's variance clamp should be
     set as training will begin, since the guide's sleep phase simulates from it. Returns a report
     (moves, landmark distance, regression errors, the sleep loss, seconds per stage)."""
+    _check_log_var(model, config.transition_log_var)  # before the minutes of grid EM
     n = min(config.episodes, len(actions))
     obs = observations[:n].double()
     act = actions[:n]
@@ -186,7 +205,7 @@ def initialize_from_grid_em(
         except ValueError as e:
             raise InitializationError(f"grid-em start: {e}") from None
     t1 = time.perf_counter()
-    set_transition(model, fit.moves, grid_config.half_width)
+    set_transition(model, fit.moves, grid_config.half_width, config.transition_log_var)
     errors = regress_maps(model, fit, config, seed=seed)
     t2 = time.perf_counter()
     torch.manual_seed(seed)
