@@ -165,7 +165,7 @@ def judge(ck: Path, held, seed: int) -> dict:
     model, guide, _ = load_model_and_guide(ck)
     r = evaluate_model(model, guide, held, DiagnosticConfig(iwae_particles=0, k_steps=(1,)), seed=seed)
     return {"doors": r["doors_found"], "spurious": r["spurious_door_regions"], "goal": r["goal_reward_found"],
-            "r2": round(r["alignment"]["r2_position_on_latent"], 3), "guide_r2": round(r["alignment"]["guide_r2_position_on_latent"], 3),
+            "r2": round(r["alignment"]["r2_position_on_latent"], 3), "guide_r2": round(r["alignment"]["guide_r2_position_on_latent"], 3), "guide_mean_r2": round(r["alignment"]["guide_posterior_mean_r2"], 3),
             "elbo": round(r["heldout_elbo_per_step"], 3), "exact": round(r["heldout_log_likelihood_per_step"], 3)}
 
 

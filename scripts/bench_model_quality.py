@@ -78,6 +78,7 @@ def main(argv=None) -> int:
             "r2": round(res["alignment"]["r2_position_on_latent"], 3),
             "spurious_door_regions": res["spurious_door_regions"],
             "guide_r2": round(res["alignment"]["guide_r2_position_on_latent"], 3),
+            "guide_posterior_mean_r2": _round(res["alignment"]["guide_posterior_mean_r2"]),
             "heldout_elbo_per_step": round(res["heldout_elbo_per_step"], 3),
             "heldout_iwae_per_step": res.get("heldout_iwae_per_step"),
             "exact_log_likelihood_per_step": res["heldout_log_likelihood_per_step"],
@@ -98,9 +99,13 @@ def main(argv=None) -> int:
     ok = sum(r["doors_found"] == 4 and r["goal_reward_found"] and not r["spurious_door_regions"] for r in rows)
     print(f"all 4 doors, the goal reward and no spurious door: {ok} of {len(rows)} seeds; doors per seed {[r['doors_found'] for r in rows]}")
     print(f"guide_r2_min: {_worst(rows, 'guide_r2', min)} elbo_gap_max: {_worst(rows, 'elbo_gap_per_step', max)} "
-          f"exact_vs_start_min: {_worst(rows, 'exact_vs_start', min)}")
+          f"exact_vs_start_min: {_worst(rows, 'exact_vs_start', min)} guide_posterior_mean_r2_min: {_worst(rows, 'guide_posterior_mean_r2', min)}")
     atomic_write_json(out / "summary.json", {"rows": rows, "successes": ok, **run_metadata(None, {"train": tc.to_dict(), "model": mc.to_dict(), "guide": gc.to_dict(), "init": ic.to_dict(), "grid": grc.to_dict()}, seeds=args.seeds)})
     return 0
+
+
+def _round(v: float | None) -> float | None:
+    return None if v is None else round(v, 3)
 
 
 def _exact_vs_start(summary: dict) -> float | None:

@@ -95,8 +95,9 @@ def test_train_and_evaluate_model_commands(tmp_path, capsys):
     out = tmp_path / "eval.json"
     capsys.readouterr()
     assert main(["evaluate-model", "--model", str(ck), "--out", str(out), "--episodes", "20"]) == 0
-    line = capsys.readouterr().out.splitlines()[-1]
+    line, guide_line = capsys.readouterr().out.splitlines()[-2:]
     assert line.startswith("per step: held-out ELBO") and "<= IWAE (K=64)" in line and "<= exact log-likelihood" in line, line
+    assert guide_line.startswith("guide R2: ") and "on its mean path" in guide_line and "on its posterior mean" in guide_line, guide_line
     r = json.loads(out.read_text())
     assert 0 <= r["doors_found"] <= 4 and isinstance(r["goal_reward_found"], bool)
     assert set(r["k_step_accuracy"]) == {"0", "1", "5", "10"} and 0.0 <= r["no_door_baseline_accuracy"] <= 1.0
@@ -157,6 +158,9 @@ def test_exact_states_judge_the_model_apart_from_its_guide():
     assert exact["alignment"]["states"] == "exact" and by_guide["alignment"]["states"] == "guide"
     assert exact["alignment"]["r2_position_on_latent"] > 0.6 > by_guide["alignment"]["r2_position_on_latent"] + 0.3
     assert exact["alignment"]["guide_r2_position_on_latent"] == pytest.approx(by_guide["alignment"]["r2_position_on_latent"])
+    # the guide's posterior mean by its draws is reported beside its mean path
+    assert 0.0 <= exact["alignment"]["guide_posterior_mean_r2"] <= 1.0
+    assert evaluate_model(model, guide, held, DiagnosticConfig(guide_draws=0, iwae_particles=0))["alignment"]["guide_posterior_mean_r2"] is None
     assert exact["heldout_log_likelihood_per_step"] > exact["heldout_elbo_per_step"] and by_guide["heldout_log_likelihood_per_step"] is None
     # the gap in order: ELBO <= IWAE (K = 64) <= exact, each gap the exact value less the bound
     elbo, iwae, ll = (exact[k] for k in ("heldout_elbo_per_step", "heldout_iwae_per_step", "heldout_log_likelihood_per_step"))
@@ -170,3 +174,29 @@ def test_exact_states_judge_the_model_apart_from_its_guide():
     obs, act, rew = data_tensors(held)
     with pytest.raises(ValueError, match="exact states need a 1-D latent"):
         exact_state_means(build(ModelConfig(latent_dim=2), GuideConfig())[0], obs, act, rew, around=torch.zeros(1))
+
+
+def test_the_guides_posterior_mean_averages_its_draws_under_its_own_seed():
+    from delip_pyro.data import data_tensors
+    from delip_pyro.diagnostics.quality import DiagnosticConfig, guide_posterior_means
+    from delip_pyro.inference.guide import GuideConfig
+    from delip_pyro.inference.loading import build
+    from delip_pyro.inference.model import ModelConfig
+
+    _, guide = build(ModelConfig(latent_dim=1, hidden_dim=16), GuideConfig(combiner_hidden=16))
+    obs, act, rew = data_tensors(collect_random(8, seed=0, n_steps=12), "cpu")
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    one = guide_posterior_means(guide, obs, act, rew, draws=1, seed=5)
+    assert torch.equal(torch.get_rng_state(), before)  # the caller's random stream is untouched
+    torch.manual_seed(5)
+    assert torch.equal(one, guide.sample_states(obs, act, rew))  # one draw is one guide path
+    # many draws, in batches of 3 episode copies: the same figure for the same seed, and two seeds'
+    # means agree far more closely than two single draws do
+    a = guide_posterior_means(guide, obs, act, rew, draws=64, seed=1, max_batch=24)
+    assert torch.equal(a, guide_posterior_means(guide, obs, act, rew, draws=64, seed=1, max_batch=24))
+    b = guide_posterior_means(guide, obs, act, rew, draws=64, seed=2, max_batch=24)
+    single = guide_posterior_means(guide, obs, act, rew, draws=1, seed=2)
+    assert a.shape == (8, 12, 1) and (a - b).pow(2).mean() < 0.1 * (one - single).pow(2).mean()
+    with pytest.raises(ValueError, match="guide_draws must be an integer >= 0"):
+        DiagnosticConfig(guide_draws=-1)

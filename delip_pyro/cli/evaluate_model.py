@@ -55,7 +55,15 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {out} and {fig}"
     )
     print(bounds_line(result))
+    print(guide_line(result["alignment"]))
     return 0
+
+
+def guide_line(alignment: dict) -> str:
+    """The guide's R^2 of position in one line: on its posterior mean (its draws) and on its mean path."""
+    mean = alignment.get("guide_posterior_mean_r2")
+    line = f"guide R2: {alignment['guide_r2_position_on_latent']:.3f} on its mean path"
+    return line + ("" if mean is None else f", {mean:.3f} on its posterior mean")
 
 
 def bounds_line(result: dict) -> str:

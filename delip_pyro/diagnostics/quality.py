@@ -51,6 +51,10 @@ class DiagnosticConfig:
     # the number of held-out episodes it smooths, the first ones (its cost grows with both)
     smoother_particles: int = 512
     smoother_episodes: int = 100
+    # draws per episode of the guide's posterior mean E_q[s_t], whose R^2 is the like of the exact
+    # posterior's (a mean of marginals); the mean path (each step's mean given the previous mean) is
+    # reported beside it. 0: skip (docs/findings.md#the-guides-posterior-mean)
+    guide_draws: int = 16
 
     def __post_init__(self) -> None:
         def count(v) -> bool:
@@ -61,7 +65,7 @@ class DiagnosticConfig:
             problems.append(f"episodes must be a positive integer, got {self.episodes!r}")
         if not self.grid_step > 0:
             problems.append(f"grid_step must be > 0, got {self.grid_step!r}")
-        for name in ("iwae_particles", "smoother_particles"):
+        for name in ("iwae_particles", "smoother_particles", "guide_draws"):
             v = getattr(self, name)
             if not (count(v) and v >= 0):
                 problems.append(f"{name} must be an integer >= 0 (0: skip), got {v!r}")
@@ -110,6 +114,28 @@ def exact_state_means(model, observations: torch.Tensor, actions: torch.Tensor, 
 
 
 @torch.no_grad()
+@torch.no_grad()
+def guide_posterior_means(guide, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None, draws: int,
+                          seed: int = 0, max_batch: int = 4000) -> torch.Tensor:
+    """``E_q[s_t]`` per episode and step, ``[B, T, D]``: the mean of ``draws`` guide paths, drawn
+    ``k`` copies of the episodes at a time (at most ``max_batch`` rows), under its own seed."""
+    B = actions.shape[0]
+    per = max(1, min(draws, max_batch // max(B, 1)))
+
+    def copies(x, k):
+        return None if x is None else x.repeat((k,) + (1,) * (x.dim() - 1))
+
+    total, done = 0.0, 0
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        while done < draws:
+            k = min(per, draws - done)
+            paths = guide.sample_states(copies(observations, k), copies(actions, k), copies(rewards, k))
+            total = total + paths.reshape(k, B, *paths.shape[1:]).sum(0)
+            done += k
+    return total / draws
+
+
 def k_step_accuracy(model, states: torch.Tensor, observations: torch.Tensor, actions: torch.Tensor, k: int, threshold=0.5) -> float:
     """Open-loop accuracy of the discretised observation ``k`` steps ahead: from the guide's state at
     ``t``, roll the transition mean forward with the true actions, threshold ``mu^o`` and compare."""
@@ -135,8 +161,12 @@ def evaluate_model(
     env = env or data.env_config
     pomdp = DoorsPOMDP(env)
     obs, act, rew = data_tensors(data, next(model.parameters()).device)
-    states = guide.sample_states(obs, act, rew if guide.config.reward_input else None, mean=True)
+    guide_rew = rew if guide.config.reward_input else None
+    states = guide.sample_states(obs, act, guide_rew, mean=True)
     guide_r2 = align(states.cpu().numpy(), data.positions).r2
+    guide_mean_r2 = None
+    if config.guide_draws > 0:
+        guide_mean_r2 = align(guide_posterior_means(guide, obs, act, guide_rew, config.guide_draws, seed).cpu().numpy(), data.positions).r2
     has_r = data.has_rewards if use_rewards is None else (use_rewards and data.has_rewards)
     use_exact = config.states == "exact" or (config.states == "auto" and model.latent_dim == 1)
     exact_ll = None
@@ -182,7 +212,8 @@ def evaluate_model(
         "open_reward_max_elsewhere": goal_elsewhere,
         "wall_penalties_found": bool(r_pred[wall_left, 0].min() < -config.threshold and r_pred[wall_right, 1].min() < -config.threshold),
         "alignment": {"method": al.method, "states": "exact" if use_exact else "guide", "r2_position_on_latent": al.r2, "slope": al.slope, "intercept": al.intercept,
-                      "guide_r2_position_on_latent": guide_r2,
+                      "guide_r2_position_on_latent": guide_r2,  # on the guide's mean path
+                      "guide_posterior_mean_r2": guide_mean_r2,  # on E_q[s_t], config.guide_draws draws (None: skipped)
                       "smoother_r2_position_on_latent": None if smoother is None else smoother["r2_position_on_latent"]},
         "observation_mae": float(np.abs(o_pred - o_true).mean()),
         "reward_mae": float(np.abs(r_pred - r_true).mean()),

@@ -286,7 +286,7 @@ def model_quality(ckpt: Path, cell: Cell, config: ExperimentConfig) -> dict | No
     res = evaluate_model(model, guide, held, DiagnosticConfig(episodes=config.quality_episodes), seed=cell.seed)
     al = res["alignment"]
     return {**{k: res.get(k) for k in QUALITY_KEYS}, "r2_position": al["r2_position_on_latent"], "states": al["states"],
-            "guide_r2_position": al["guide_r2_position_on_latent"], "episodes": config.quality_episodes,
+            "guide_r2_position": al["guide_r2_position_on_latent"], "guide_posterior_mean_r2": al["guide_posterior_mean_r2"], "episodes": config.quality_episodes,
             "seconds": time.perf_counter() - t0}
 
 
