@@ -83,6 +83,8 @@ def main(argv=None) -> int:
             "heldout_iwae_per_step": res.get("heldout_iwae_per_step"),
             "exact_log_likelihood_per_step": res["heldout_log_likelihood_per_step"],
             "elbo_gap_per_step": None if res["heldout_log_likelihood_per_step"] is None else round(res["heldout_log_likelihood_per_step"] - res["heldout_elbo_per_step"], 3),
+            # the same gap with the ELBO from the IWAE's 64 draws an episode (one draw is heavy-tailed)
+            "elbo_many_draws_gap_per_step": _round(res["elbo_many_draws_gap_per_step"]),
             # the model's exact held-out log-likelihood after training less the start's (the trainer's episodes)
             "exact_vs_start": _exact_vs_start(summary),
             "k_step_accuracy": res["k_step_accuracy"],
@@ -99,7 +101,8 @@ def main(argv=None) -> int:
     ok = sum(r["doors_found"] == 4 and r["goal_reward_found"] and not r["spurious_door_regions"] for r in rows)
     print(f"all 4 doors, the goal reward and no spurious door: {ok} of {len(rows)} seeds; doors per seed {[r['doors_found'] for r in rows]}")
     print(f"guide_r2_min: {_worst(rows, 'guide_r2', min)} elbo_gap_max: {_worst(rows, 'elbo_gap_per_step', max)} "
-          f"exact_vs_start_min: {_worst(rows, 'exact_vs_start', min)} guide_posterior_mean_r2_min: {_worst(rows, 'guide_posterior_mean_r2', min)}")
+          f"exact_vs_start_min: {_worst(rows, 'exact_vs_start', min)} guide_posterior_mean_r2_min: {_worst(rows, 'guide_posterior_mean_r2', min)} "
+          f"elbo_many_draws_gap_max: {_worst(rows, 'elbo_many_draws_gap_per_step', max)}")
     atomic_write_json(out / "summary.json", {"rows": rows, "successes": ok, **run_metadata(None, {"train": tc.to_dict(), "model": mc.to_dict(), "guide": gc.to_dict(), "init": ic.to_dict(), "grid": grc.to_dict()}, seeds=args.seeds)})
     return 0
 

@@ -97,6 +97,7 @@ def test_train_and_evaluate_model_commands(tmp_path, capsys):
     assert main(["evaluate-model", "--model", str(ck), "--out", str(out), "--episodes", "20"]) == 0
     line, guide_line = capsys.readouterr().out.splitlines()[-2:]
     assert line.startswith("per step: held-out ELBO") and "<= IWAE (K=64)" in line and "<= exact log-likelihood" in line, line
+    assert "(from 64 draws an episode: " in line, line
     assert guide_line.startswith("guide R2: ") and "on its mean path" in guide_line and "on its posterior mean" in guide_line, guide_line
     r = json.loads(out.read_text())
     assert 0 <= r["doors_found"] <= 4 and isinstance(r["goal_reward_found"], bool)
@@ -167,6 +168,10 @@ def test_exact_states_judge_the_model_apart_from_its_guide():
     assert exact["iwae_particles"] == 64 and exact["iwae_episodes"] == 100
     assert elbo < iwae < ll + 0.02
     assert exact["elbo_gap_per_step"] == pytest.approx(ll - elbo) and exact["iwae_gap_per_step"] == pytest.approx(ll - iwae)
+    # the ELBO from the IWAE's 64 draws an episode: below the IWAE, near the one-draw estimate of the same ELBO
+    many = exact["heldout_elbo_many_draws_per_step"]
+    assert many < iwae and abs(many - elbo) < 0.5 * (iwae - elbo) + 0.05
+    assert exact["elbo_many_draws_gap_per_step"] == pytest.approx(ll - many)
     assert exact["smoother"] is None  # a 1-D latent has its exact answer
     with pytest.raises(ValueError, match="iwae_particles must be an integer >= 0"):
         DiagnosticConfig(iwae_particles=-1)

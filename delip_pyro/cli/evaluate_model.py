@@ -72,6 +72,7 @@ def bounds_line(result: dict) -> str:
     iwae, exact = result["heldout_iwae_per_step"], result["heldout_log_likelihood_per_step"]
     bounds = [f"held-out ELBO {result['heldout_elbo_per_step']:.3f}"]
     if iwae is not None:
+        bounds[0] += f" (from {result['iwae_particles']} draws an episode: {result['heldout_elbo_many_draws_per_step']:.3f})"
         bounds.append(f"IWAE (K={result['iwae_particles']}) {iwae:.3f}")
     if exact is not None:
         bounds.append(f"exact log-likelihood {exact:.3f}")

@@ -174,10 +174,11 @@ def evaluate_model(
         states, exact_ll = exact_state_means(model, obs, act, rew if has_r else None, around=states)
     al = align(states.cpu().numpy(), data.positions, config.alignment)
     elbo = evaluate_elbo(model, guide, data, seed=seed, use_rewards=has_r)
-    iwae = None
+    iwae = elbo_k = None
     if config.iwae_particles > 0:
         lml = log_marginal_likelihood(model, guide, data, n_particles=config.iwae_particles, seed=seed, use_rewards=has_r)
         iwae = float(lml["iwae"].mean()) / act.shape[1]
+        elbo_k = float(lml["elbo"].mean()) / act.shape[1]  # the same ELBO, from iwae_particles draws an episode
     smoother = None
     if model.latent_dim > 1 and config.smoother_particles > 0:
         n = min(config.smoother_episodes, data.n_episodes)
@@ -220,11 +221,15 @@ def evaluate_model(
         # the guide's gap, per step on every held-out episode: ELBO <= IWAE <= the exact log-likelihood
         "heldout_elbo_per_step": elbo,
         "heldout_iwae_per_step": iwae,  # None: skipped (iwae_particles 0)
+        # the ELBO again, as the mean log-weight of the IWAE's draws: one draw an episode is heavy-tailed
+        # (docs/findings.md#the-elbo-from-many-draws)
+        "heldout_elbo_many_draws_per_step": elbo_k,
         "iwae_particles": config.iwae_particles,
         "iwae_episodes": data.n_episodes if iwae is not None else 0,
         "heldout_log_likelihood_per_step": exact_ll,  # exact, on a grid (1-D latents with exact states; else None)
         "elbo_gap_per_step": None if exact_ll is None else exact_ll - elbo,
         "iwae_gap_per_step": None if exact_ll is None or iwae is None else exact_ll - iwae,
+        "elbo_many_draws_gap_per_step": None if exact_ll is None or elbo_k is None else exact_ll - elbo_k,
         # D > 1: the particle smoother on the first smoother["episodes"] episodes (else None)
         "smoother_log_likelihood_per_step": None if smoother is None else smoother["log_likelihood_per_step"],
         "smoother": smoother,
