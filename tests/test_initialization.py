@@ -54,6 +54,15 @@ def test_set_transition_uses_the_moves_on_the_first_coordinate():
         set_transition(model, (0.9, -1.1, 0.05), log_var=-12.0)
 
 
+def test_the_start_leaves_the_transition_at_the_clamp_it_ran_under():
+    from delip_pyro.inference.init.start import transition_log_var
+
+    assert transition_log_var(DelipModel(ModelConfig()), InitConfig()) == -5.0  # clamp_transition_log_var
+    assert transition_log_var(DelipModel(ModelConfig(clamp_transition_log_var=None)), InitConfig()) == -3.0  # clamp_log_var
+    assert transition_log_var(DelipModel(ModelConfig(clamp_transition=False)), InitConfig()) is None  # its own, unclamped
+    assert transition_log_var(DelipModel(ModelConfig()), InitConfig(transition_log_var=-3.0)) == -3.0  # an override
+
+
 def test_init_config_rejects_bad_values():
     with pytest.raises(InitializationError, match="init method must be 'random' or 'grid-em'"):
         InitConfig(method="magic")
@@ -94,9 +103,9 @@ def test_trainer_starts_from_the_grid_fit_and_resumes_without_refitting(data, tm
     assert report["method"] == "grid-em" and report["episodes"] == 400 and report["landmark_distance"] is not None
     # the landmarks were found in the data: the two wall signals
     assert report["landmarks"] == [0, 1] and report["landmark_search"]["source"] == "found"
-    # the transition is the grid's moves, with its initial variance; the clock includes the start
+    # the transition is the grid's moves, its variance the clamp the start ran under; the clock includes the start
     assert torch.allclose(tr.model.transition.offset[:, 0], torch.tensor(report["moves"]), atol=1e-4)
-    assert torch.equal(tr.model.transition.log_var, torch.full((3, 1), -3.0))
+    assert torch.equal(tr.model.transition.log_var, torch.full((3, 1), -5.0))
     assert tr.elapsed_s == pytest.approx(report["seconds_total"]) and tr.elapsed_s > 0
     summary = tr.run()
     assert summary["init"] == report and summary["seconds_per_step"] < tr.elapsed_s / summary["steps"]

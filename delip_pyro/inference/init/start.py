@@ -55,9 +55,11 @@ class InitConfig:
     # alone; "auto": the messages alone for a guide whose move is the model's (it cannot widen its
     # steps to the grid's jittered paths; docs/findings.md#the-models-move-in-the-guide), else both
     exact_targets: Literal["auto", "paths+messages", "messages"] = "auto"
-    # the (linear or bounded) transition's log-variance after a grid-em start. None: left at its
-    # initial value (-3, sd 0.22), which joint SVI uses once the start's clamp (sd 0.08) lifts; a
-    # number sets it, e.g. the clamp the start ran under (docs/findings.md#the-transitions-variance-after-the-start)
+    # the (linear or bounded) transition's log-variance after a grid-em start. None: the clamp the
+    # start ran under (ModelConfig.clamp_transition_log_var, sd 0.08), so joint SVI continues the
+    # model whose exact posterior the guide was fitted to; a number sets it (-3.0: the transition's
+    # initial value, sd 0.22, which SVI otherwise takes up when the clamp lifts: the gap was larger
+    # on 5 seeds of 5, docs/findings.md#the-transitions-variance-after-the-start)
     transition_log_var: float | None = None
 
     def __post_init__(self) -> None:
@@ -143,6 +145,17 @@ def regress_maps(model: DelipModel, fit: GridFit, config: InitConfig, seed: int 
     return {"observation_rmse": o_err, "reward_rmse": r_err}
 
 
+def transition_log_var(model: DelipModel, config: InitConfig) -> float | None:
+    """The transition's log-variance the start leaves: ``config.transition_log_var``, or for None the
+    clamp value the start ran under (None: the model does not clamp its transition, which keeps its own)."""
+    if config.transition_log_var is not None:
+        return config.transition_log_var
+    if not model.config.clamp_transition:
+        return None
+    c = model.config.clamp_transition_log_var
+    return model.config.clamp_log_var if c is None else c
+
+
 def _check_log_var(model: DelipModel, log_var: float | None) -> None:
     """Refuse a transition log-variance outside the model's always-on bounds."""
     if log_var is not None and not model.config.min_log_var <= log_var <= model.config.max_log_var:
@@ -185,7 +198,7 @@ def initialize_from_grid_em(
     ``rewards [N, T]`` or None (the first ``config.episodes``). The model's variance clamp should be
     set as training will begin, since the guide's sleep phase simulates from it. Returns a report
     (moves, landmark distance, regression errors, the sleep loss, seconds per stage)."""
-    _check_log_var(model, config.transition_log_var)  # before the minutes of grid EM
+    _check_log_var(model, transition_log_var(model, config))  # before the minutes of grid EM
     n = min(config.episodes, len(actions))
     obs = observations[:n].double()
     act = actions[:n]
@@ -205,7 +218,7 @@ def initialize_from_grid_em(
         except ValueError as e:
             raise InitializationError(f"grid-em start: {e}") from None
     t1 = time.perf_counter()
-    set_transition(model, fit.moves, grid_config.half_width, config.transition_log_var)
+    set_transition(model, fit.moves, grid_config.half_width, transition_log_var(model, config))
     errors = regress_maps(model, fit, config, seed=seed)
     t2 = time.perf_counter()
     torch.manual_seed(seed)
