@@ -71,10 +71,11 @@ VARIANTS = {
     # the bounded transition's box moved from the grid's edges (+-20) to +-16, just beyond the wall
     # signals' edges (+-14.8 on the saved starts; the best held-out likelihood of a scan)
     "box16": {"box": 16.0},
-    # the transition's log-variance set to the clamp the start ran under (-5, sd 0.08) instead of its
-    # initial -3 (sd 0.22), which joint SVI otherwise uses from its first step while the transition is
-    # held; then held (as the default) or free
+    # the transition's log-variance after the start set in the copy: -5 (sd 0.08), the clamp the start
+    # ran under (InitConfig.transition_log_var's default), or -3 (sd 0.22), its initial value, which
+    # joint SVI took up when the clamp lifted before that default; then held (as the default) or free
     "tr_logvar-5": {"transition_log_var": -5.0},
+    "tr_logvar-3": {"transition_log_var": -3.0},
     "tr_logvar-5_free": {"transition_log_var": -5.0, "freeze_transition_epochs": 0},
 }
 

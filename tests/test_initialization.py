@@ -105,7 +105,7 @@ def test_trainer_starts_from_the_grid_fit_and_resumes_without_refitting(data, tm
     assert report["landmarks"] == [0, 1] and report["landmark_search"]["source"] == "found"
     # the transition is the grid's moves, its variance the clamp the start ran under; the clock includes the start
     assert torch.allclose(tr.model.transition.offset[:, 0], torch.tensor(report["moves"]), atol=1e-4)
-    assert torch.equal(tr.model.transition.log_var, torch.full((3, 1), -5.0))
+    assert torch.equal(tr.model.transition.log_var, torch.full((3, 1), -5.0)) and report["transition_log_var"] == -5.0
     assert tr.elapsed_s == pytest.approx(report["seconds_total"]) and tr.elapsed_s > 0
     summary = tr.run()
     assert summary["init"] == report and summary["seconds_per_step"] < tr.elapsed_s / summary["steps"]

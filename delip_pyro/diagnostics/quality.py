@@ -114,7 +114,6 @@ def exact_state_means(model, observations: torch.Tensor, actions: torch.Tensor, 
 
 
 @torch.no_grad()
-@torch.no_grad()
 def guide_posterior_means(guide, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None, draws: int,
                           seed: int = 0, max_batch: int = 4000) -> torch.Tensor:
     """``E_q[s_t]`` per episode and step, ``[B, T, D]``: the mean of ``draws`` guide paths, drawn
@@ -136,6 +135,7 @@ def guide_posterior_means(guide, observations: torch.Tensor, actions: torch.Tens
     return total / draws
 
 
+@torch.no_grad()
 def k_step_accuracy(model, states: torch.Tensor, observations: torch.Tensor, actions: torch.Tensor, k: int, threshold=0.5) -> float:
     """Open-loop accuracy of the discretised observation ``k`` steps ahead: from the guide's state at
     ``t``, roll the transition mean forward with the true actions, threshold ``mu^o`` and compare."""

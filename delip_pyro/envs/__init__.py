@@ -4,12 +4,12 @@ import gymnasium as gym
 
 from .doors import (
     ACTION_NAMES,
+    LAYOUTS,
     LEFT,
     N_ACTIONS,
     OBS_DIM,
     OPEN,
     RIGHT,
-    LAYOUTS,
     SIGNAL_NAMES,
     DoorsConfig,
     DoorsPOMDP,

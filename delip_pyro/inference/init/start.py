@@ -218,7 +218,8 @@ def initialize_from_grid_em(
         except ValueError as e:
             raise InitializationError(f"grid-em start: {e}") from None
     t1 = time.perf_counter()
-    set_transition(model, fit.moves, grid_config.half_width, transition_log_var(model, config))
+    tr_log_var = transition_log_var(model, config)
+    set_transition(model, fit.moves, grid_config.half_width, tr_log_var)
     errors = regress_maps(model, fit, config, seed=seed)
     t2 = time.perf_counter()
     torch.manual_seed(seed)
@@ -229,6 +230,7 @@ def initialize_from_grid_em(
         "method": "grid-em",
         "episodes": n,
         "moves": [round(m, 4) for m in fit.moves],
+        "transition_log_var": tr_log_var,  # None: the transition keeps its own
         "landmarks": None if fit.landmarks is None else list(fit.landmarks),  # the signals the maps were anchored on
         "landmark_search": fit.landmark_search,  # given or found (find_landmarks: persistence per signal and action)
         "landmark_distance": fit.landmark_distance,
