@@ -34,7 +34,7 @@ def _tensors(data: TrajectoryDataset, episodes):
     return (idx, *data_tensors(data.subset(idx)))
 
 
-def _repeat(x: torch.Tensor | None, k: int) -> torch.Tensor | None:
+def repeat_draws(x: torch.Tensor | None, k: int) -> torch.Tensor | None:
     """``[B, ...] -> [k * B, ...]``, draw-major (draw ``j`` of episode ``b`` at row ``j * B + b``)."""
     return None if x is None else x.repeat((k,) + (1,) * (x.dim() - 1))
 
@@ -62,12 +62,12 @@ def posterior_inference_data(
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     k = n_draws * n_chains
-    states = guide.sample_states(_repeat(obs, k), _repeat(act, k), _repeat(rew, k))  # [k B, T, D]
+    states = guide.sample_states(repeat_draws(obs, k), repeat_draws(act, k), repeat_draws(rew, k))  # [k B, T, D]
     D = states.shape[-1]
     flat = states.reshape(-1, D)
     o_loc, o_scale = model.observation_params(flat)
     o_draw = o_loc + o_scale * torch.randn(o_loc.shape, generator=gen)
-    r_loc, r_scale = model.reward_params(flat, _repeat(act, k).reshape(-1))
+    r_loc, r_scale = model.reward_params(flat, repeat_draws(act, k).reshape(-1))
     r_draw = r_loc + r_scale * torch.randn(r_loc.shape, generator=gen)
     shape = (n_chains, n_draws, B, T)
     K = o_loc.shape[-1]
@@ -188,7 +188,7 @@ def log_marginal_likelihood(
 def _log_weights(model, guide, obs, act, rew, k: int, use_rewards: bool) -> torch.Tensor:
     """``log p(o, r, s | a) - log q(s | o, r, a)`` of ``k`` guide draws per episode, ``[k, B]`` float64."""
     B = act.shape[0]
-    args = (_repeat(obs, k), _repeat(act, k), _repeat(rew, k))
+    args = (repeat_draws(obs, k), repeat_draws(act, k), repeat_draws(rew, k))
     guide_tr = poutine.trace(guide.guide).get_trace(*args, register=False)
     model_args = args if use_rewards else args[:2] + (None,)
     model_tr = poutine.trace(poutine.replay(model.model, trace=guide_tr)).get_trace(*model_args, register=False)

@@ -20,7 +20,7 @@ from ..data import TrajectoryDataset, data_tensors
 from ..envs import DoorsConfig, DoorsPOMDP
 from ..inference.init.grid_hmm import model_on_grid, smooth
 from ..inference.objectives import evaluate_elbo
-from ..posterior import log_marginal_likelihood
+from ..posterior import log_marginal_likelihood, repeat_draws
 from .alignment import align
 from .regions import count_doors, goal_reward_peaks
 from ..inference.smoother import particle_smoother
@@ -120,16 +120,12 @@ def guide_posterior_means(guide, observations: torch.Tensor, actions: torch.Tens
     ``k`` copies of the episodes at a time (at most ``max_batch`` rows), under its own seed."""
     B = actions.shape[0]
     per = max(1, min(draws, max_batch // max(B, 1)))
-
-    def copies(x, k):
-        return None if x is None else x.repeat((k,) + (1,) * (x.dim() - 1))
-
     total, done = 0.0, 0
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         while done < draws:
             k = min(per, draws - done)
-            paths = guide.sample_states(copies(observations, k), copies(actions, k), copies(rewards, k))
+            paths = guide.sample_states(repeat_draws(observations, k), repeat_draws(actions, k), repeat_draws(rewards, k))
             total = total + paths.reshape(k, B, *paths.shape[1:]).sum(0)
             done += k
     return total / draws

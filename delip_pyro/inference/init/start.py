@@ -198,7 +198,8 @@ def initialize_from_grid_em(
     ``rewards [N, T]`` or None (the first ``config.episodes``). The model's variance clamp should be
     set as training will begin, since the guide's sleep phase simulates from it. Returns a report
     (moves, landmark distance, regression errors, the sleep loss, seconds per stage)."""
-    _check_log_var(model, transition_log_var(model, config))  # before the minutes of grid EM
+    tr_log_var = transition_log_var(model, config)
+    _check_log_var(model, tr_log_var)  # before the minutes of grid EM
     n = min(config.episodes, len(actions))
     obs = observations[:n].double()
     act = actions[:n]
@@ -218,7 +219,6 @@ def initialize_from_grid_em(
         except ValueError as e:
             raise InitializationError(f"grid-em start: {e}") from None
     t1 = time.perf_counter()
-    tr_log_var = transition_log_var(model, config)
     set_transition(model, fit.moves, grid_config.half_width, tr_log_var)
     errors = regress_maps(model, fit, config, seed=seed)
     t2 = time.perf_counter()
