@@ -76,8 +76,8 @@ def main(argv=None) -> int:
     p.add_argument("--latent-dim", type=int, default=1)
     p.add_argument("--combiner", nargs="+", default=["residual", "full"], choices=["residual", "full", "smoother"])
     p.add_argument("--move", nargs="+", default=["learned"], choices=["learned", "model"], help="the smoother's move (GuideConfig.move)")
-    p.add_argument("--emission", nargs="+", default=["learned"], choices=["learned", "model"],
-                   help="the smoother's emission (GuideConfig.emission; 'model' needs --move model)")
+    p.add_argument("--emission", nargs="+", default=["learned"], choices=["learned", "model", "first"],
+                   help="the smoother's emission (GuideConfig.emission; 'model' and 'first' need --move model)")
     p.add_argument("--elbo", nargs="+", default=["trace", "jit"], choices=["trace", "jit"])
     p.add_argument("--no-epoch", action="store_true", help="skip the full-epoch measurement")
     p.add_argument("--seed", type=int, default=0)
@@ -91,8 +91,9 @@ def main(argv=None) -> int:
     print(f"batch 100, T = {data.n_steps}, {args.threads} thread(s), {args.episodes} episodes per epoch")
     runs = [(c, m, e) for c in args.combiner for m in (args.move if c == "smoother" else ["learned"])
             for e in (args.emission if (c, m) == ("smoother", "model") else ["learned"])]
-    if "model" in args.emission and not any(e == "model" for _, _, e in runs):
-        p.error("--emission model needs --combiner smoother and --move model")
+    for e in set(args.emission) - {"learned"}:
+        if not any(e == used for _, _, used in runs):
+            p.error(f"--emission {e} needs --combiner smoother and --move model")
     if "jit" in args.elbo and any(m == "model" for c, m, _ in runs if c == "smoother"):
         p.error("--elbo jit cannot trace the model's move (--move model); pass --elbo trace with it")
     for combiner, move, emission in runs:

@@ -34,6 +34,8 @@ def test_backward_messages_times_the_prediction_are_the_smoothing_posteriors():
     with_step = rest * torch.exp(log_e)
     assert torch.allclose(with_step / with_step.sum(-1, keepdim=True), msg, atol=1e-10)
     assert torch.allclose(rest[:, -1], torch.full_like(rest[:, -1], 1.0 / len(grid)))  # nothing after the last step
+    after_first = backward_messages(P, log_e, act, include_first_step=False)  # left out at t = 1 alone
+    assert torch.allclose(after_first[:, 0], rest[:, 0]) and torch.allclose(after_first[:, 1:], msg[:, 1:])
     first = torch.exp(log_p0) * msg[:, 0]
     assert torch.allclose(first / first.sum(-1, keepdim=True), gamma[:, 0], atol=1e-10)
     for t in range(1, act.shape[1]):
@@ -125,11 +127,12 @@ def test_bounded_transition_holds_the_mean_in_its_box():
     assert grid[0] < -30 and grid[-1] > 35
 
 
-@pytest.mark.parametrize("move, fit_paths, emission", [("learned", True, "learned"), ("model", False, "learned"), ("model", False, "model")])
+@pytest.mark.parametrize("move, fit_paths, emission",
+                         [("learned", True, "learned"), ("model", False, "learned"), ("model", False, "model"), ("model", False, "first")])
 def test_exact_start_makes_the_guide_localise_on_a_known_model(move, fit_paths, emission):
     """A known-good 1-D model; the smoother guide fitted to its exact posterior places held-out robots,
     with its own move (paths and messages), the model's (the messages alone), or the model's move and
-    emission (the messages of the rest of the episode)."""
+    emission (the messages of the rest of the episode), or its emission at the first step alone."""
     torch.manual_seed(0)
     data = collect_random(300, seed=0)
     model = DelipModel(ModelConfig(latent_dim=1))
@@ -137,7 +140,7 @@ def test_exact_start_makes_the_guide_localise_on_a_known_model(move, fit_paths, 
     obs, act, rew = data_tensors(data)
     guide = DelipGuide(1, GuideConfig(combiner="smoother", move=move, emission=emission), model.config)
     guide.bind_model(model)
-    posterior = GridPosterior(model, obs, act, rew, points=161, include_step=emission == "learned")
+    posterior = GridPosterior(model, obs, act, rew, points=161, include_step=emission != "model", include_first_step=emission == "learned")
     exact = exact_log_likelihood(model, obs[:50], act[:50], rew[:50], points=161)
     held = collect_random(100, seed=1)
     h_obs, h_act, h_rew = data_tensors(held)
@@ -254,9 +257,52 @@ def test_the_models_emission_makes_the_step_the_models_move_times_its_emission()
     assert guide.sample_states(obs, act, rew, mean=True).shape == (2, 9, 1)
 
 
+def test_the_models_emission_at_the_first_step_alone():
+    """emission="first": with a vague message, q(s_1) is the model's prior times its emission of the
+    first step, normalised; the steps after it are the move times the message, as with the learned
+    emission; the Pyro guide and ``log_prob`` agree."""
+    from pyro import poutine
+
+    torch.manual_seed(4)
+    model, guide = build(ModelConfig(latent_dim=1), GuideConfig(emission="first", knot_spacing=0.02))
+    with torch.no_grad():
+        guide.out_message.weight.zero_(), guide.out_message.bias[-4:].fill_(guide.model_config.max_log_var + 4)
+    _, plain = build(ModelConfig(latent_dim=1), GuideConfig())  # the same networks, the learned emission
+    plain.load_state_dict(guide.state_dict())
+    plain.bind_model(model)
+    obs, act, rew = torch.rand(2, 9, 3), torch.randint(0, 3, (2, 9)), torch.rand(2, 9)
+    maps = guide.emission_maps()
+    assert guide.evidence(maps, obs, act, rew, 3) is None and guide.evidence(maps, obs, act, rew, slice(1, None)) is None
+    pre = torch.zeros(2, guide.config.combiner_hidden)
+    d = guide.step_distribution(pre, guide.s0.expand(2, -1), start=True, evidence=guide.evidence(maps, obs, act, rew, 0))
+    g = torch.linspace(-20, 20, 40001)
+    loc, scale = model.prior_params()
+    o_loc, o_scale = model.observation_params(g[:, None])
+    for b in range(2):
+        log_e = torch.distributions.Normal(o_loc, o_scale).log_prob(obs[b, 0]).sum(-1)
+        r_loc, r_scale = model.reward_params(g[:, None], act[b, 0].expand(len(g)))
+        log_p = torch.distributions.Normal(loc[0], scale[0]).log_prob(g) + log_e + torch.distributions.Normal(r_loc, r_scale).log_prob(rew[b, 0])
+        target = torch.exp(log_p - log_p.max())
+        target = target / (target.sum() * float(g[1] - g[0]))
+        q = d.log_prob(torch.stack([g, g], 1)[..., None])[:, b].exp()
+        assert torch.allclose(q.float(), target, atol=0.02 * float(target.max()))
+    s_prev = torch.tensor([[1.0], [-2.0]])
+    later, same = (gd.step_distribution(pre, s_prev, prev_action=act[:, 3]) for gd in (guide, plain))
+    x = torch.tensor([[0.5], [-1.5]])
+    assert torch.equal(later.log_prob(x), same.log_prob(x))
+    tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
+    tr.compute_log_prob()
+    assert type(tr.nodes["s_1"]["fn"]).__name__ == "TiltedNormal" and type(tr.nodes["s_2"]["fn"]).__name__ == "MixtureOfDiagNormals"
+    from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-3)
+
+
 def test_the_models_emission_is_validated():
-    with pytest.raises(ValueError, match="move='model'"):
-        GuideConfig(emission="model", move="learned")
+    for emission in ("model", "first"):
+        with pytest.raises(ValueError, match="move='model'"):
+            GuideConfig(emission=emission, move="learned")
+        with pytest.raises(ValueError, match="1-D latent"):
+            DelipGuide(2, GuideConfig(emission=emission))
     with pytest.raises(ValueError, match="emission must be"):
         GuideConfig(emission="exact")
     with pytest.raises(ValueError, match="knot_spacing must be > 0"):

@@ -10,7 +10,8 @@ Three combiners:
   message read from the summary, the exact conditional's form; the move is the model's own prior
   and transition (``move="model"``, default) or a head of the guide (``move="learned"``). With
   ``emission="model"`` the model's own emission of the step joins the move on knots, and the
-  message carries only the rest of the episode (:mod:`.tilted`).
+  message carries only the rest of the episode (:mod:`.tilted`); ``emission="first"`` does so for
+  ``q(s_1)`` alone.
 - ``"residual"``: ``q(s_t | s_{t-1}, ...) = sum_k w_k N(s_{t-1} + delta_k, sigma_k)`` with
   ``w, delta, sigma`` read from the summary alone. The increments are then independent given the
   data, so a whole trajectory is one vectorised mixture draw and a cumulative sum: no Python loop
@@ -59,8 +60,9 @@ class GuideConfig:
     # knot_spacing over +-knot_half_width, into q(s_t | s_{t-1}), a Gaussian move tilted by a
     # piecewise-linear log-weight, so that the message carries only the rest of the episode and a
     # step-like signal cuts the move where it switches (1-D latents with the model's move;
-    # docs/findings.md#the-models-emission-in-the-guide). "learned": the message carries the step too
-    emission: Literal["learned", "model"] = "learned"
+    # docs/findings.md#the-models-emission-in-the-guide). "first": so for q(s_1) alone, where the
+    # episode starts, and the learned message after it. "learned": the message carries the step too
+    emission: Literal["learned", "model", "first"] = "learned"
     knot_spacing: float = 0.05
     knot_half_width: float = 24.0
     knot_window: float = 10.0  # after t = 1, the knots within this many of the move's sds are used
@@ -71,20 +73,24 @@ class GuideConfig:
             raise ValueError(f"combiner must be 'residual', 'full' or 'smoother', got {self.combiner!r}")
         if self.move not in ("learned", "model"):
             raise ValueError(f"move must be 'learned' or 'model', got {self.move!r}")
-        if self.emission not in ("learned", "model"):
-            raise ValueError(f"emission must be 'learned' or 'model', got {self.emission!r}")
-        if self.emission == "model" and not self.uses_model_move:
-            raise ValueError("emission='model' needs the smoother combiner with the model's move (move='model'), "
+        if self.emission not in ("learned", "model", "first"):
+            raise ValueError(f"emission must be 'learned', 'model' or 'first', got {self.emission!r}")
+        if self.emission != "learned" and not self.uses_model_move:
+            raise ValueError(f"emission={self.emission!r} needs the smoother combiner with the model's move (move='model'), "
                              f"got combiner {self.combiner!r} and move {self.move!r}")
         for name in ("knot_spacing", "knot_half_width", "knot_window"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.emission == "model" and not 2 <= 2 * self.knot_half_width / self.knot_spacing <= 100_000:
+        if self.emission != "learned" and not 2 <= 2 * self.knot_half_width / self.knot_spacing <= 100_000:
             raise ValueError(f"knot_half_width / knot_spacing gives {2 * self.knot_half_width / self.knot_spacing:.0f} "
                              "knots; use between 2 and 100,000")
         for name in ("rnn_hidden", "combiner_hidden", "n_components"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def tilts(self, start: bool) -> bool:
+        """Whether ``q(s_t | s_{t-1})`` holds the model's emission of its step (``start``: ``t = 1``)."""
+        return self.emission == "model" or (self.emission == "first" and start)
 
     @property
     def uses_model_move(self) -> bool:
@@ -124,9 +130,9 @@ class DelipGuide(nn.Module):
             self._mixture_heads(H, K, D)
         self.register_buffer("clamp_on", torch.tensor(0.0))
         self._move_model = None
-        if config.emission == "model":
+        if config.emission != "learned":
             if D != 1:
-                raise ValueError(f"emission='model' puts the model's emission on knots of a 1-D latent; this guide's latent has {D} dimensions")
+                raise ValueError(f"emission={config.emission!r} puts the model's emission on knots of a 1-D latent; this guide's latent has {D} dimensions")
             n = int(round(2 * config.knot_half_width / config.knot_spacing)) + 1
             self.register_buffer("knots", torch.linspace(-config.knot_half_width, config.knot_half_width, n, dtype=torch.float64), persistent=False)
 
@@ -150,18 +156,19 @@ class DelipGuide(nn.Module):
         return loc, model.scale_from_log_var(log_var, "transition")
 
     def emission_maps(self) -> tuple[torch.Tensor, ...] | None:
-        """``emission="model"``: the model's observation and reward distributions at the knots
-        (:meth:`DelipModel.emission_maps`, read, not trained); None otherwise."""
-        if self.config.emission != "model":
+        """``emission="model"`` or ``"first"``: the model's observation and reward distributions at the
+        knots (:meth:`DelipModel.emission_maps`, read, not trained); None otherwise."""
+        if self.config.emission == "learned":
             return None
         if self._move_model is None:
-            raise RuntimeError("this guide's emission is the model's (emission='model'): call bind_model(model) first")
+            raise RuntimeError(f"this guide's emission is the model's (emission={self.config.emission!r}): call bind_model(model) first")
         return self._move_model.emission_maps(self.knots.to(self.s0.dtype)[:, None])
 
     def evidence(self, maps, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None, t) -> tuple | None:
-        """What :meth:`step_distribution` needs of step(s) ``t`` (an index or a slice) for ``emission="model"``:
-        ``(maps, o_t, a_t, r_t)``, the rewards only if this guide reads them; None when ``maps`` is None."""
-        if maps is None:
+        """What :meth:`step_distribution` needs of step(s) ``t`` (an index or a slice) whose steps hold the
+        model's emission: ``(maps, o_t, a_t, r_t)``, the rewards only if this guide reads them; None when
+        ``maps`` is None or (``emission="first"``) ``t`` is not the first step."""
+        if maps is None or not self.config.tilts(isinstance(t, int) and t == 0):
             return None
         r = rewards[:, t] if rewards is not None and self.config.reward_input else None
         return maps, observations[:, t], actions[:, t], r
@@ -246,7 +253,7 @@ class DelipGuide(nn.Module):
                           prev_action: torch.Tensor | None = None, evidence: tuple | None = None) -> TorchDistribution:
         """``q(s_t | ...)`` from the step's pre-activation ``[B, H]`` and ``s_{t-1} [B, D]`` (``s_0`` and
         ``start=True`` at ``t = 1``); ``prev_action [B]``: ``a_{t-1}``, which the model's move needs;
-        ``evidence``: the step's :meth:`evidence`, which ``emission="model"`` needs."""
+        ``evidence``: the step's :meth:`evidence`, which a step holding the model's emission needs."""
         if self.config.combiner == "smoother":
             return self._smoother_step(torch.tanh(pre_t), s_prev, start, prev_action=prev_action, evidence=evidence)
         if self.config.combiner == "full":
@@ -280,14 +287,14 @@ class DelipGuide(nn.Module):
         with ``move="model"`` the model's transition and prior) times the backward message: per
         component the precision-weighted product, weighted by how well the move agrees with it. The
         exact conditional has this form for a Gaussian message. ``parts``: :meth:`_smoother_parts` of
-        ``hid``, if already computed. With ``emission="model"``, the move times the emission and the
-        message on knots (:meth:`_tilted_step`)."""
+        ``hid``, if already computed. Where the step holds the model's emission
+        (:meth:`GuideConfig.tilts`), the move times the emission and the message on knots (:meth:`_tilted_step`)."""
         delta, sigma, (logits, m, v) = parts if parts is not None else self._smoother_parts(hid)
         if self.config.uses_model_move:
             pred, sigma = self._model_move(s_prev, prev_action, start)
-            if self.config.emission == "model":
+            if self.config.tilts(start):
                 if evidence is None:
-                    raise ValueError("emission='model' needs the step's evidence (see DelipGuide.evidence)")
+                    raise ValueError(f"emission={self.config.emission!r} needs the step's evidence (see DelipGuide.evidence)")
                 return self._tilted_step(pred, sigma, (logits, m, v), evidence, start)
         elif start:
             pred = self.s0.expand_as(s_prev)

@@ -37,9 +37,11 @@ class GridPosterior:
     ``rew [N, T]`` or None: filtering distributions and backward messages, ``[N, T, G]`` each
     (float32), computed in chunks of ``chunk`` episodes; the model's latent beyond the first
     coordinate is read at the prior's mean. ``include_step=False``: the messages of the rest of the
-    episode alone (for a guide that puts the model's emission into its steps)."""
+    episode alone (for a guide that puts the model's emission into its steps); ``include_first_step``
+    decides it for ``t = 1`` alone (default: ``include_step``)."""
 
-    def __init__(self, model, obs, act, rew, points: int = 241, chunk: int = 500, include_step: bool = True):
+    def __init__(self, model, obs, act, rew, points: int = 241, chunk: int = 500, include_step: bool = True,
+                 include_first_step: bool | None = None):
         self.grid = latent_grid(model, points)
         self.act = act
         alphas, messages = [], []
@@ -48,7 +50,7 @@ class GridPosterior:
                 sl = slice(i, i + chunk)
                 log_p0, P, log_e = model_on_grid(model, self.grid, obs[sl].double(), act[sl], None if rew is None else rew[sl].double())
                 alphas.append(forward(log_p0, P, log_e, act[sl])[1].float())
-                messages.append(backward_messages(P, log_e, act[sl], include_step).float())
+                messages.append(backward_messages(P, log_e, act[sl], include_step, include_first_step).float())
         self.P = P.float()
         self.alpha, self.messages = torch.cat(alphas), torch.cat(messages)
 

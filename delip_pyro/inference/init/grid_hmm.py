@@ -142,11 +142,14 @@ def smooth(log_p0: torch.Tensor, P: torch.Tensor, log_e: torch.Tensor, act: torc
 
 
 @torch.no_grad()
-def backward_messages(P: torch.Tensor, log_e: torch.Tensor, act: torch.Tensor, include_step: bool = True) -> torch.Tensor:
+def backward_messages(P: torch.Tensor, log_e: torch.Tensor, act: torch.Tensor, include_step: bool = True,
+                      include_first_step: bool | None = None) -> torch.Tensor:
     """``p(o_{t:T}, r_{t:T} | s_t, a)`` as a function of ``s_t``, normalised over the grid: what the step
     and the rest of the episode say about ``s_t`` ``[B, T, G]`` (the arguments of :func:`forward`).
     Times the one-step prediction ``p(s_t | o_{<t})`` it is the smoothing posterior. Without
-    ``include_step``, what the rest of the episode alone says, ``p(o_{t+1:T}, r_{t+1:T} | s_t, a)``."""
+    ``include_step``, what the rest of the episode alone says, ``p(o_{t+1:T}, r_{t+1:T} | s_t, a)``;
+    ``include_first_step`` (default: ``include_step``) decides it for ``t = 1`` alone."""
+    first = include_step if include_first_step is None else include_first_step
     B, T, G = log_e.shape
     A = P.shape[0]
     P = _flush(P)
@@ -155,11 +158,12 @@ def backward_messages(P: torch.Tensor, log_e: torch.Tensor, act: torch.Tensor, i
     out = torch.empty_like(e)
     beta = torch.ones(B, G, dtype=e.dtype)
     for t in range(T - 1, -1, -1):
-        if not include_step:
+        with_step = first if t == 0 else include_step
+        if not with_step:
             out[:, t] = beta / beta.sum(-1, keepdim=True).clamp_min(1e-300)
         msg = e[:, t] * beta
         msg = msg / msg.sum(-1, keepdim=True).clamp_min(1e-300)
-        if include_step:
+        if with_step:
             out[:, t] = msg
         if t > 0:
             beta = (msg @ P_back).view(B, A, G).gather(1, act[:, t - 1].view(-1, 1, 1).expand(B, 1, G))[:, 0]

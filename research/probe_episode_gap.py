@@ -1,0 +1,102 @@
+"""Where does a checkpoint's variational gap lie, episode by episode?
+
+For each checkpoint, on the held-out episodes ``delip evaluate-model --seed S`` uses (or ``--data``):
+the exact log-likelihood, the IWAE bound and the ELBO (the mean log-weight of the same ``--particles``
+draws) per episode. It prints the gap's mean, its median episode, the share the worst ``--top``
+episodes carry and the gap without them, the episodes that start against a wall, and the worst
+episodes with their start positions.
+
+    python research/probe_episode_gap.py --model runs/trv13/seed3.pt --seed 3
+
+Measured: docs/findings.md#the-models-emission-at-the-first-step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from delip_pyro import __version__
+from delip_pyro.data import TrajectoryDataset, collect_random, data_tensors
+from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET
+from delip_pyro.envs import DoorsConfig
+from delip_pyro.inference.init.exact_guide import latent_grid
+from delip_pyro.inference.init.grid_hmm import forward, model_on_grid
+from delip_pyro.inference.loading import load_model_and_guide
+from delip_pyro.posterior import log_marginal_likelihood
+
+
+@torch.no_grad()
+def exact_per_episode(model, data: TrajectoryDataset, points: int = 241, chunk: int = 250) -> np.ndarray:
+    """The model's exact ``log p(o, r | a)`` of each episode on a grid of its 1-D latent ``[N]``."""
+    obs, act, rew = data_tensors(data)
+    grid = latent_grid(model, points)
+    out = []
+    for i in range(0, len(act), chunk):
+        sl = slice(i, i + chunk)
+        log_p0, P, log_e = model_on_grid(model, grid, obs[sl].double(), act[sl], rew[sl].double())
+        out.append(forward(log_p0, P, log_e, act[sl])[0].numpy())
+    return np.concatenate(out)
+
+
+def episode_gaps(path: str, seed: int, episodes: int, particles: int, top: int, data_path: str | None) -> dict:
+    """The per-episode gaps of one checkpoint, summarised (nats per step)."""
+    model, guide, ck = load_model_and_guide(path)
+    if model.latent_dim != 1:
+        raise SystemExit(f"{path}: the exact likelihood needs a 1-D latent; this model's has {model.latent_dim}")
+    env = DoorsConfig.from_dict(ck.get("data", {}).get("env") or {})
+    data = TrajectoryDataset.load(data_path) if data_path else collect_random(episodes, HELDOUT_SEED_OFFSET + seed, env)
+    T = data.n_steps
+    exact = exact_per_episode(model, data) / T
+    with torch.no_grad():
+        lml = log_marginal_likelihood(model, guide, data, n_particles=particles, seed=seed)
+    iwae, elbo = np.asarray(lml["iwae"]) / T, np.asarray(lml["elbo"]) / T
+    gap = exact - elbo
+    worst = np.argsort(-gap)[:top]
+    rest = np.setdiff1d(np.arange(len(gap)), worst)
+    x0 = data.positions[:, 0, 0] if data.positions.ndim == 3 else data.positions[:, 0]
+    at_wall = np.abs(x0) >= env.x_max - env.step_size
+    return {
+        "model": path, "episodes": len(gap), "particles": particles,
+        "gap_mean": float(gap.mean()), "iwae_gap_mean": float((exact - iwae).mean()),
+        "gap_median": float(np.median(gap)), "iwae_minus_elbo_median": float(np.median(iwae - elbo)),
+        f"worst_{top}_share": float(gap[worst].sum() / gap.sum()), f"gap_without_worst_{top}": float(gap[rest].mean()),
+        "wall_start_episodes": int(at_wall.sum()),
+        "wall_start_gap_mean": float(gap[at_wall].mean()) if at_wall.any() else None,
+        "gap_without_wall_starts": float(gap[~at_wall].mean()),
+        "worst": [{"episode": int(i), "x0": round(float(x0[i]), 2), "gap": round(float(gap[i]), 2),
+                   "iwae_gap": round(float(exact[i] - iwae[i]), 2)} for i in worst],
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", nargs="+", required=True, help="checkpoints written by `delip train` (1-D latents)")
+    p.add_argument("--seed", type=int, default=0, help="the held-out episodes' seed, as evaluate-model's --seed")
+    p.add_argument("--episodes", type=int, default=500)
+    p.add_argument("--data", default=None, help="held-out dataset (.npz) instead of fresh episodes")
+    p.add_argument("--particles", type=int, default=64)
+    p.add_argument("--top", type=int, default=5)
+    p.add_argument("--num-threads", type=int, default=1)
+    p.add_argument("--out", default=None, help="also write the results as JSON")
+    args = p.parse_args(argv)
+    for name in ("episodes", "particles", "top"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    torch.set_num_threads(args.num_threads)
+    rows = []
+    for path in args.model:
+        r = episode_gaps(path, args.seed, args.episodes, args.particles, args.top, args.data)
+        rows.append(r)
+        print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"version": __version__, "seed": args.seed, "rows": rows}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
