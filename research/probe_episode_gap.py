@@ -4,7 +4,9 @@ For each checkpoint, on the held-out episodes ``delip evaluate-model --seed S`` 
 the exact log-likelihood, the IWAE bound and the ELBO (the mean log-weight of the same ``--particles``
 draws) per episode. It prints the gap's mean, its median episode, the share the worst ``--top``
 episodes carry and the gap without them, the episodes that start against a wall, and the worst
-episodes with their start positions.
+episodes with their start positions. Then the same for the position's error: each episode's mean
+squared error of the aligned exact posterior mean and of the guide's mean path, and the share of
+the R^2's shortfall the worst episodes carry.
 
     python research/probe_episode_gap.py --model runs/trv13/seed3.pt --seed 3
 
@@ -21,7 +23,8 @@ import torch
 
 from delip_pyro import __version__
 from delip_pyro.data import TrajectoryDataset, collect_random, data_tensors
-from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET
+from delip_pyro.diagnostics.alignment import align
+from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, exact_state_means
 from delip_pyro.envs import DoorsConfig
 from delip_pyro.inference.init.exact_guide import latent_grid
 from delip_pyro.inference.init.grid_hmm import forward, model_on_grid
@@ -42,6 +45,27 @@ def exact_per_episode(model, data: TrajectoryDataset, points: int = 241, chunk: 
     return np.concatenate(out)
 
 
+def position_errors(model, guide, data: TrajectoryDataset, top: int) -> dict:
+    """Per episode, the squared error of the aligned exact posterior mean and of the guide's mean
+    path: the R^2 of each, and the share of its shortfall the worst ``top`` episodes carry."""
+    obs, act, rew = data_tensors(data)
+    x = data.positions.reshape(len(act), -1).astype(np.float64)
+    with torch.no_grad():
+        guide_states = guide.sample_states(obs, act, rew if guide.config.reward_input else None, mean=True)
+        exact_states, _ = exact_state_means(model, obs, act, rew, around=guide_states)
+    out = {}
+    for name, states in (("exact", exact_states), ("guide", guide_states)):
+        s = states.numpy()
+        coef = np.asarray(align(s, data.positions).position_coef)
+        err = ((s @ coef[:-1] + coef[-1]) - x) ** 2
+        per_episode = err.mean(1)
+        worst = np.argsort(-per_episode)[:top]
+        out[name] = {"r2": float(1 - err.mean() / x.var()), f"worst_{top}_share": float(per_episode[worst].sum() / per_episode.sum()),
+                     "median_episode_mse": float(np.median(per_episode)),
+                     "worst": [{"episode": int(i), "x0": round(float(x[i, 0]), 2), "mse": round(float(per_episode[i]), 1)} for i in worst]}
+    return out
+
+
 def episode_gaps(path: str, seed: int, episodes: int, particles: int, top: int, data_path: str | None) -> dict:
     """The per-episode gaps of one checkpoint, summarised (nats per step)."""
     model, guide, ck = load_model_and_guide(path)
@@ -57,7 +81,7 @@ def episode_gaps(path: str, seed: int, episodes: int, particles: int, top: int, 
     gap = exact - elbo
     worst = np.argsort(-gap)[:top]
     rest = np.setdiff1d(np.arange(len(gap)), worst)
-    x0 = data.positions[:, 0, 0] if data.positions.ndim == 3 else data.positions[:, 0]
+    x0 = data.positions.reshape(len(gap), -1)[:, 0]
     at_wall = np.abs(x0) >= env.x_max - env.step_size
     return {
         "model": path, "episodes": len(gap), "particles": particles,
@@ -69,7 +93,17 @@ def episode_gaps(path: str, seed: int, episodes: int, particles: int, top: int, 
         "gap_without_wall_starts": float(gap[~at_wall].mean()),
         "worst": [{"episode": int(i), "x0": round(float(x0[i]), 2), "gap": round(float(gap[i]), 2),
                    "iwae_gap": round(float(exact[i] - iwae[i]), 2)} for i in worst],
+        "position": position_errors(model, guide, data, top),
     }
+
+
+def _rounded(obj):
+    """``obj`` with every float rounded to 3 places, for printing."""
+    if isinstance(obj, dict):
+        return {k: _rounded(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_rounded(v) for v in obj]
+    return round(obj, 3) if isinstance(obj, float) else obj
 
 
 def main(argv=None) -> int:
@@ -91,7 +125,7 @@ def main(argv=None) -> int:
     for path in args.model:
         r = episode_gaps(path, args.seed, args.episodes, args.particles, args.top, args.data)
         rows.append(r)
-        print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}))
+        print(json.dumps(_rounded(r)))
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"version": __version__, "seed": args.seed, "rows": rows}, f, indent=1)

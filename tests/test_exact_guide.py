@@ -297,6 +297,16 @@ def test_the_models_emission_at_the_first_step_alone():
     assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-3)
 
 
+def test_the_automatic_emission_is_the_first_steps_for_a_1d_latent_with_the_models_move():
+    """emission="auto" (the default) is made concrete when the guide is built, so that a checkpoint
+    stores what was used: "first" for a 1-D latent with the model's move, else "learned"."""
+    assert GuideConfig().emission == "auto"
+    assert GuideConfig().resolved(1).emission == "first" and GuideConfig().resolved(2).emission == "learned"
+    assert GuideConfig(move="learned").resolved(1).emission == "learned"
+    assert GuideConfig(emission="model").resolved(1).emission == "model"
+    assert DelipGuide(1, GuideConfig()).config.emission == "first" and DelipGuide(2, GuideConfig()).config.emission == "learned"
+
+
 def test_the_models_emission_is_validated():
     for emission in ("model", "first"):
         with pytest.raises(ValueError, match="move='model'"):

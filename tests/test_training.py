@@ -396,17 +396,19 @@ def test_a_guide_on_the_models_move_trains_and_resumes(data, tmp_path):
     assert not (tmp_path / "jit.pt").exists()
 
 
-def test_a_guide_on_the_models_emission_trains_and_reloads(data, tmp_path):
-    """--guide-emission model: SVI improves the ELBO, the checkpoint reloads with the same guide
-    (the same ELBO), and checkpoints that predate the field keep the learned emission."""
+@pytest.mark.parametrize("emission, used", [("model", "model"), ("auto", "first")])
+def test_a_guide_on_the_models_emission_trains_and_reloads(data, tmp_path, emission, used):
+    """--guide-emission model, and the default (the first step's): SVI improves the ELBO, the
+    checkpoint stores the emission used and reloads with the same guide (the same ELBO), and
+    checkpoints that predate the field keep the learned emission."""
     cfg = TrainConfig(**SMALL, max_epochs=3, lr=3e-3, freeze_transition_epochs=0)
     tr = Trainer(data, tmp_path / "m.pt", seed=4, model_config=ModelConfig(hidden_dim=32),
-                 guide_config=GuideConfig(combiner_hidden=16, emission="model"), config=cfg, progress=False, init_config=RANDOM)
+                 guide_config=GuideConfig(combiner_hidden=16, emission=emission), config=cfg, progress=False, init_config=RANDOM)
     before = evaluate_elbo(tr.model, tr.guide, tr.train_data, seed=0)
     tr.run()
     assert evaluate_elbo(tr.model, tr.guide, tr.train_data, seed=0) > before
     model, guide, ck = load_model_and_guide(tmp_path / "m.pt")
-    assert guide.config.emission == "model" and guide._move_model is model
+    assert ck["guide_config"]["emission"] == used and guide.config.emission == used and guide._move_model is model
     assert evaluate_elbo(model, guide, tr.heldout_data, seed=3) == evaluate_elbo(tr.model, tr.guide, tr.heldout_data, seed=3)
     old = {k: v for k, v in ck["guide_config"].items() if k not in ("emission", "knot_spacing", "knot_half_width", "knot_window")}
     assert GuideConfig.from_saved(old).emission == "learned"

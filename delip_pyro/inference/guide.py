@@ -23,7 +23,7 @@ All emit one Pyro site per step (``s_1 .. s_T``, each ``[B, D]``), matching the 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Literal
 
 import pyro
@@ -61,8 +61,10 @@ class GuideConfig:
     # piecewise-linear log-weight, so that the message carries only the rest of the episode and a
     # step-like signal cuts the move where it switches (1-D latents with the model's move;
     # docs/findings.md#the-models-emission-in-the-guide). "first": so for q(s_1) alone, where the
-    # episode starts, and the learned message after it. "learned": the message carries the step too
-    emission: Literal["learned", "model", "first"] = "learned"
+    # episode starts, and the learned message after it (docs/findings.md#the-models-emission-at-the-first-step).
+    # "learned": the message carries the step too. "auto": "first" for a 1-D latent with the model's
+    # move, else "learned" (resolved when the guide is built, so a checkpoint stores what was used)
+    emission: Literal["auto", "learned", "model", "first"] = "auto"
     knot_spacing: float = 0.05
     knot_half_width: float = 24.0
     knot_window: float = 10.0  # after t = 1, the knots within this many of the move's sds are used
@@ -73,9 +75,9 @@ class GuideConfig:
             raise ValueError(f"combiner must be 'residual', 'full' or 'smoother', got {self.combiner!r}")
         if self.move not in ("learned", "model"):
             raise ValueError(f"move must be 'learned' or 'model', got {self.move!r}")
-        if self.emission not in ("learned", "model", "first"):
-            raise ValueError(f"emission must be 'learned', 'model' or 'first', got {self.emission!r}")
-        if self.emission != "learned" and not self.uses_model_move:
+        if self.emission not in ("auto", "learned", "model", "first"):
+            raise ValueError(f"emission must be 'auto', 'learned', 'model' or 'first', got {self.emission!r}")
+        if self.emission in ("model", "first") and not self.uses_model_move:
             raise ValueError(f"emission={self.emission!r} needs the smoother combiner with the model's move (move='model'), "
                              f"got combiner {self.combiner!r} and move {self.move!r}")
         for name in ("knot_spacing", "knot_half_width", "knot_window"):
@@ -87,6 +89,12 @@ class GuideConfig:
         for name in ("rnn_hidden", "combiner_hidden", "n_components"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def resolved(self, latent_dim: int) -> "GuideConfig":
+        """This configuration with ``emission="auto"`` made concrete for a ``latent_dim``-D latent."""
+        if self.emission != "auto":
+            return self
+        return replace(self, emission="first" if latent_dim == 1 and self.uses_model_move else "learned")
 
     def tilts(self, start: bool) -> bool:
         """Whether ``q(s_t | s_{t-1})`` holds the model's emission of its step (``start``: ``t = 1``)."""
@@ -112,7 +120,7 @@ class DelipGuide(nn.Module):
 
     def __init__(self, latent_dim: int, config: GuideConfig | None = None, model_config: ModelConfig | None = None):
         super().__init__()
-        self.config = config = config or GuideConfig()
+        self.config = config = (config or GuideConfig()).resolved(latent_dim)
         # the clamp's value, mode and bounds, and the task's sizes
         self.model_config = model_config = model_config or ModelConfig(latent_dim=latent_dim)
         self.latent_dim = D = latent_dim

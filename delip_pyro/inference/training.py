@@ -387,7 +387,7 @@ class Trainer:
             raise TrainingError("--elbo jit cannot trace a guide whose move is the model's (--guide-move model); use --elbo trace")
         if self.config.model_states == "exact" and model_config.latent_dim != 1:
             raise TrainingError("--model-states exact needs a 1-D latent (an exact grid posterior)")
-        self.model_config, self.guide_config = model_config, guide_config
+        self.model_config, self.guide_config = model_config, guide_config.resolved(model_config.latent_dim)
         self.init_config, self.grid_config = init_config or InitConfig(), grid_config or GridEMConfig()
         if self.config.mode == "rewards-only":  # the pretrained model is the start
             self.init_config = InitConfig(method="random")
