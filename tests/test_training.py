@@ -321,8 +321,8 @@ def test_the_iwae_objective_is_per_trajectory_and_trains(data, tmp_path):
     elbo = -sum(Trace_ELBO(num_particles=64).loss(m, g, obs, act, rew) for _ in range(3)) / 3 / act.numel()
     ref = log_marginal_likelihood(model, guide, tr.train_data, episodes=list(range(20)), n_particles=64)
     per_step = float(ref["iwae"].sum()) / act.numel()
-    # (a bound over the whole batch at once would sit within log(64) / (20 * 15) of the ELBO)
-    assert iwae > elbo + 1.0 and abs(iwae - per_step) < 0.1 * (iwae - elbo), (elbo, iwae, per_step)
+    # a bound over the whole batch at once would sit within log(64) / (20 * 15) of the ELBO
+    assert iwae > elbo + 10 * math.log(64) / act.numel() and abs(iwae - per_step) < 0.1 * (iwae - elbo), (elbo, iwae, per_step)
 
 
 def test_exact_model_states_follow_the_exact_likelihoods_gradient(data, tmp_path):
@@ -388,7 +388,7 @@ def test_a_guide_on_the_models_move_trains_and_resumes(data, tmp_path):
     model, guide, ck = load_model_and_guide(tmp_path / "m.pt")
     assert guide.config.move == "model" and guide._move_model is model
     assert evaluate_elbo(model, guide, tr.heldout_data, seed=3) == evaluate_elbo(tr.model, tr.guide, tr.heldout_data, seed=3)
-    old = {k: v for k, v in ck["guide_config"].items() if k != "move"}
+    old = {k: v for k, v in ck["guide_config"].items() if k not in ("move", "emission")}  # older than both fields
     assert GuideConfig.from_saved(old).move == "learned"
     with pytest.raises(TrainingError, match="--guide-move model"):  # refused before any work
         Trainer(data, tmp_path / "jit.pt", seed=4, guide_config=GuideConfig(move="model"), config=TrainConfig(**SMALL, elbo="jit"),
