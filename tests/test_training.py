@@ -355,6 +355,9 @@ def test_exact_model_states_follow_the_exact_likelihoods_gradient(data, tmp_path
         TrainConfig(model_states="exact", guide_objective="sleep")
     with pytest.raises(TrainingError, match="needs a 1-D latent"):  # before the start's work
         Trainer(data, tmp_path / "d2.pt", seed=0, model_config=ModelConfig(latent_dim=2), config=TrainConfig(model_states="exact"), progress=False)
+    with pytest.raises(TrainingError, match="guide-emission first puts the model's emission on knots of a 1-D latent"):
+        Trainer(data, tmp_path / "d2.pt", seed=0, model_config=ModelConfig(latent_dim=2), guide_config=GuideConfig(emission="first"), progress=False)
+    assert not (tmp_path / "d2.pt").exists()
     with pytest.raises(TrainingError, match="exact-targets messages needs the smoother"):  # before the start's work
         Trainer(data, tmp_path / "res.pt", seed=0, guide_config=GuideConfig(combiner="residual"), init_config=InitConfig(exact_targets="messages"),
                 progress=False)
