@@ -26,23 +26,9 @@ from delip_pyro.data import TrajectoryDataset, collect_random, data_tensors
 from delip_pyro.diagnostics.alignment import align
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, exact_state_means
 from delip_pyro.envs import DoorsConfig
-from delip_pyro.inference.init.exact_guide import latent_grid
-from delip_pyro.inference.init.grid_hmm import forward, model_on_grid
+from delip_pyro.inference.init.exact_guide import exact_log_likelihoods
 from delip_pyro.inference.loading import load_model_and_guide
 from delip_pyro.posterior import log_marginal_likelihood
-
-
-@torch.no_grad()
-def exact_per_episode(model, data: TrajectoryDataset, points: int = 241, chunk: int = 250) -> np.ndarray:
-    """The model's exact ``log p(o, r | a)`` of each episode on a grid of its 1-D latent ``[N]``."""
-    obs, act, rew = data_tensors(data)
-    grid = latent_grid(model, points)
-    out = []
-    for i in range(0, len(act), chunk):
-        sl = slice(i, i + chunk)
-        log_p0, P, log_e = model_on_grid(model, grid, obs[sl].double(), act[sl], rew[sl].double())
-        out.append(forward(log_p0, P, log_e, act[sl])[0].numpy())
-    return np.concatenate(out)
 
 
 def position_errors(model, guide, data: TrajectoryDataset, top: int) -> dict:
@@ -74,7 +60,8 @@ def episode_gaps(path: str, seed: int, episodes: int, particles: int, top: int, 
     env = DoorsConfig.from_dict(ck.get("data", {}).get("env") or {})
     data = TrajectoryDataset.load(data_path) if data_path else collect_random(episodes, HELDOUT_SEED_OFFSET + seed, env)
     T = data.n_steps
-    exact = exact_per_episode(model, data) / T
+    obs, act, rew = data_tensors(data)
+    exact = exact_log_likelihoods(model, obs, act, rew).numpy() / T
     with torch.no_grad():
         lml = log_marginal_likelihood(model, guide, data, n_particles=particles, seed=seed)
     iwae, elbo = np.asarray(lml["iwae"]) / T, np.asarray(lml["elbo"]) / T

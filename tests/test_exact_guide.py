@@ -8,7 +8,7 @@ import torch
 from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.diagnostics.alignment import align
 from delip_pyro.inference.guide import DelipGuide, GuideConfig
-from delip_pyro.inference.init.exact_guide import GridPosterior, exact_log_likelihood, fit_guide_to_posterior, latent_grid
+from delip_pyro.inference.init.exact_guide import GridPosterior, exact_log_likelihood, exact_log_likelihoods, fit_guide_to_posterior, latent_grid
 from delip_pyro.inference.init.grid_hmm import backward_messages, forward, model_on_grid, move_matrices, sample_path_sets, sample_paths, smooth
 from delip_pyro.inference.loading import build
 from delip_pyro.inference.model import DelipModel, ModelConfig
@@ -152,6 +152,19 @@ def test_exact_start_makes_the_guide_localise_on_a_known_model(move, fit_paths, 
     if emission == "learned":  # untrained, the guide is dead reckoning (with the model's emission, a filter)
         assert before < 0.5
     assert math.isfinite(exact) and exact > 0  # the task's signals are sharp: well above a flat model's
+
+
+def test_each_episodes_exact_likelihood_does_not_depend_on_the_chunks():
+    """exact_log_likelihoods: one value per episode, the same in chunks of 3 as one at a time, and
+    their sum per step is exact_log_likelihood."""
+    torch.manual_seed(0)
+    data = collect_random(7, seed=2, n_steps=20)
+    obs, act, rew = data_tensors(data)
+    model = DelipModel(ModelConfig(latent_dim=1))
+    chunked = exact_log_likelihoods(model, obs, act, rew, points=81, chunk=3)
+    alone = torch.cat([exact_log_likelihoods(model, obs[i : i + 1], act[i : i + 1], rew[i : i + 1], points=81) for i in range(7)])
+    assert chunked.shape == (7,) and torch.allclose(chunked, alone)
+    assert float(chunked.sum()) / act.numel() == pytest.approx(exact_log_likelihood(model, obs, act, rew, points=81))
 
 
 def test_the_messages_alone_train_only_the_message():

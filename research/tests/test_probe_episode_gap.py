@@ -1,4 +1,4 @@
-"""The episode-gap probe's exact likelihood (research/probe_episode_gap.py): a slow check, run by `make test-slow`."""
+"""The episode-gap probe's position errors (research/probe_episode_gap.py): a slow check, run by `make test-slow`."""
 
 import sys
 from pathlib import Path
@@ -7,21 +7,26 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from probe_episode_gap import exact_per_episode  # noqa: E402
+from probe_episode_gap import position_errors  # noqa: E402
 
 from delip_pyro.data import collect_random, data_tensors  # noqa: E402
-from delip_pyro.inference.init.exact_guide import exact_log_likelihood  # noqa: E402
-from delip_pyro.inference.model import DelipModel, ModelConfig  # noqa: E402
+from delip_pyro.diagnostics.alignment import align  # noqa: E402
+from delip_pyro.inference.guide import GuideConfig  # noqa: E402
+from delip_pyro.inference.loading import build  # noqa: E402
+from delip_pyro.inference.model import ModelConfig  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
 
-def test_the_episodes_exact_likelihoods_sum_to_the_diagnostics():
-    """Per episode, in chunks, the same total as the diagnostic's exact log-likelihood per step."""
+def test_the_episodes_errors_give_the_diagnostics_r2_and_a_share_of_it():
+    """Per episode, the guide's squared error averages to the alignment's R^2; the worst episodes'
+    share lies in (0, 1] and is 1 when every episode is counted."""
     torch.manual_seed(0)
-    data = collect_random(7, seed=2)
-    model = DelipModel(ModelConfig(latent_dim=1))
-    per_episode = exact_per_episode(model, data, points=81, chunk=3)
+    data = collect_random(12, seed=2, n_steps=20)
+    model, guide = build(ModelConfig(latent_dim=1), GuideConfig())
     obs, act, rew = data_tensors(data)
-    assert per_episode.shape == (7,)
-    assert per_episode.sum() / act.numel() == pytest.approx(exact_log_likelihood(model, obs, act, rew, points=81), rel=1e-6)
+    want = align(guide.sample_states(obs, act, rew, mean=True).numpy(), data.positions).r2
+    some, every = position_errors(model, guide, data, top=3), position_errors(model, guide, data, top=12)
+    assert some["guide"]["r2"] == pytest.approx(want, abs=1e-6)
+    assert 0 < some["guide"]["worst_3_share"] <= 1 and every["guide"]["worst_12_share"] == pytest.approx(1.0)
+    assert len(some["exact"]["worst"]) == 3

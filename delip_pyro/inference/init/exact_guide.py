@@ -100,13 +100,18 @@ def fit_guide_to_posterior(
 
 
 @torch.no_grad()
-def exact_log_likelihood(model, obs, act, rew, points: int = 241, chunk: int = 500) -> float:
-    """The model's exact ``log p(o, r | a)`` per step on a grid of its first latent coordinate
-    (exact for a 1-D latent), for ``obs [N, T, K]``, ``act [N, T]``, ``rew [N, T]`` or None."""
+def exact_log_likelihoods(model, obs, act, rew, points: int = 241, chunk: int = 500) -> torch.Tensor:
+    """The model's exact ``log p(o, r | a)`` of each episode ``[N]`` (float64) on a grid of its first
+    latent coordinate (exact for a 1-D latent), for ``obs [N, T, K]``, ``act [N, T]``, ``rew [N, T]`` or None."""
     grid = latent_grid(model, points)
-    total = 0.0
+    out = []
     for i in range(0, len(act), chunk):
         sl = slice(i, i + chunk)
         log_p0, P, log_e = model_on_grid(model, grid, obs[sl].double(), act[sl], None if rew is None else rew[sl].double())
-        total += float(forward(log_p0, P, log_e, act[sl])[0].sum())
-    return total / act.numel()
+        out.append(forward(log_p0, P, log_e, act[sl])[0])
+    return torch.cat(out)
+
+
+def exact_log_likelihood(model, obs, act, rew, points: int = 241, chunk: int = 500) -> float:
+    """The model's exact ``log p(o, r | a)`` per step over all episodes (:func:`exact_log_likelihoods`)."""
+    return float(exact_log_likelihoods(model, obs, act, rew, points, chunk).sum()) / act.numel()
