@@ -91,7 +91,11 @@ class GuideConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
     def resolved(self, latent_dim: int) -> "GuideConfig":
-        """This configuration with ``emission="auto"`` made concrete for a ``latent_dim``-D latent."""
+        """This configuration with ``emission="auto"`` made concrete for a ``latent_dim``-D latent;
+        refuses an emission on knots for a latent of more than one dimension."""
+        if self.emission in ("model", "first") and latent_dim != 1:
+            raise ValueError(f"emission {self.emission} puts the model's emission on knots of a 1-D latent; "
+                             f"this latent has {latent_dim} dimensions (use auto or learned)")
         if self.emission != "auto":
             return self
         return replace(self, emission="first" if latent_dim == 1 and self.uses_model_move else "learned")
@@ -138,9 +142,7 @@ class DelipGuide(nn.Module):
             self._mixture_heads(H, K, D)
         self.register_buffer("clamp_on", torch.tensor(0.0))
         self._move_model = None
-        if config.emission != "learned":
-            if D != 1:
-                raise ValueError(f"emission={config.emission!r} puts the model's emission on knots of a 1-D latent; this guide's latent has {D} dimensions")
+        if config.emission != "learned":  # 1-D, as resolved() checked
             n = int(round(2 * config.knot_half_width / config.knot_spacing)) + 1
             self.register_buffer("knots", torch.linspace(-config.knot_half_width, config.knot_half_width, n, dtype=torch.float64), persistent=False)
 

@@ -387,10 +387,11 @@ class Trainer:
             raise TrainingError("--elbo jit cannot trace a guide whose move is the model's (--guide-move model); use --elbo trace")
         if self.config.model_states == "exact" and model_config.latent_dim != 1:
             raise TrainingError("--model-states exact needs a 1-D latent (an exact grid posterior)")
-        if guide_config.emission in ("model", "first") and model_config.latent_dim != 1:
-            raise TrainingError(f"--guide-emission {guide_config.emission} puts the model's emission on knots of a 1-D latent; "
-                                f"this model's latent has {model_config.latent_dim} dimensions (use auto or learned)")
-        self.model_config, self.guide_config = model_config, guide_config.resolved(model_config.latent_dim)
+        try:
+            guide_config = guide_config.resolved(model_config.latent_dim)
+        except ValueError as e:
+            raise TrainingError(f"--guide-{e}") from None
+        self.model_config, self.guide_config = model_config, guide_config
         self.init_config, self.grid_config = init_config or InitConfig(), grid_config or GridEMConfig()
         if self.config.mode == "rewards-only":  # the pretrained model is the start
             self.init_config = InitConfig(method="random")
