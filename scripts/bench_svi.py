@@ -1,6 +1,9 @@
 """Seconds per SVI step (batch 100, T = 100) and per epoch over 8,000 episodes, Trace vs JitTrace ELBO.
 
-    flock /tmp/delip-bench.lock python scripts/bench_svi.py [--steps 20] [--threads 1] [--combiner residual full] [--move learned model] [--emission learned model]
+    flock /tmp/delip-bench.lock python scripts/bench_svi.py [--steps 20] [--threads 1] [--combiner smoother residual full] [--move model learned] [--emission auto learned model first] [--elbo trace jit]
+
+With no options it times the guide ``delip train`` uses (the smoother with the model's move and
+``emission="auto"``) under Trace_ELBO.
 
 An epoch is measured directly (one pass of balanced mini-batches over 8,000 episodes) unless
 --no-epoch. JIT runs under ``torch.jit.optimized_execution(False)`` (the default executor spent
@@ -58,7 +61,7 @@ def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoc
         for _ in range(steps):
             step()
         per_step = (time.perf_counter() - t0) / steps
-        out = {"elbo": elbo_name, "combiner": combiner, "move": move, "emission": emission, "latent_dim": latent_dim, "first_step_s": round(first, 3), "s_per_step": round(per_step, 4)}
+        out = {"elbo": elbo_name, "combiner": combiner, "move": move, "emission": guide.config.emission, "latent_dim": latent_dim, "first_step_s": round(first, 3), "s_per_step": round(per_step, 4)}
         if epoch:
             t0 = time.perf_counter()
             for _ in range(len(sampler)):
@@ -74,11 +77,11 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--episodes", type=int, default=8000)
     p.add_argument("--latent-dim", type=int, default=1)
-    p.add_argument("--combiner", nargs="+", default=["residual", "full"], choices=["residual", "full", "smoother"])
-    p.add_argument("--move", nargs="+", default=["learned"], choices=["learned", "model"], help="the smoother's move (GuideConfig.move)")
-    p.add_argument("--emission", nargs="+", default=["learned"], choices=["learned", "model", "first"],
+    p.add_argument("--combiner", nargs="+", default=["smoother"], choices=["residual", "full", "smoother"])
+    p.add_argument("--move", nargs="+", default=["model"], choices=["learned", "model"], help="the smoother's move (GuideConfig.move)")
+    p.add_argument("--emission", nargs="+", default=["auto"], choices=["auto", "learned", "model", "first"],
                    help="the smoother's emission (GuideConfig.emission; 'model' and 'first' need --move model)")
-    p.add_argument("--elbo", nargs="+", default=["trace", "jit"], choices=["trace", "jit"])
+    p.add_argument("--elbo", nargs="+", default=["trace"], choices=["trace", "jit"], help="'jit' cannot trace the model's move")
     p.add_argument("--no-epoch", action="store_true", help="skip the full-epoch measurement")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
@@ -91,7 +94,7 @@ def main(argv=None) -> int:
     print(f"batch 100, T = {data.n_steps}, {args.threads} thread(s), {args.episodes} episodes per epoch")
     runs = [(c, m, e) for c in args.combiner for m in (args.move if c == "smoother" else ["learned"])
             for e in (args.emission if (c, m) == ("smoother", "model") else ["learned"])]
-    for e in set(args.emission) - {"learned"}:
+    for e in set(args.emission) - {"learned", "auto"}:
         if not any(e == used for _, _, used in runs):
             p.error(f"--emission {e} needs --combiner smoother and --move model")
     if "jit" in args.elbo and any(m == "model" for c, m, _ in runs if c == "smoother"):
@@ -101,7 +104,7 @@ def main(argv=None) -> int:
             r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed, move, emission)
             rows.append(r)
             print(
-                f"{combiner:9s} {move:7s} {emission:7s} {elbo:6s} {r['s_per_step']:.4f} s/step (first step {r['first_step_s']:.2f} s)"
+                f"{combiner:9s} {move:7s} {r['emission']:7s} {elbo:6s} {r['s_per_step']:.4f} s/step (first step {r['first_step_s']:.2f} s)"
                 + (f", {r['s_per_epoch_8000']:.1f} s/epoch ({r['steps_per_epoch']} steps)" if "s_per_epoch_8000" in r else ""),
                 flush=True,
             )
