@@ -147,6 +147,8 @@ def test_simulate_follows_the_transition_and_the_actions():
         model.transition.A.fill_(1.0)
         model.transition.offset.copy_(torch.tensor([[-1.0], [1.0], [0.0]]))
         model.transition.log_var.fill_(-12.0)  # below the bound: scale exp(-4.5)
+        model.transition.low.fill_(-100.0)  # a box no walk from the prior's draws reaches (at +-20, 1.5 % of them did)
+        model.transition.high.fill_(100.0)
     act = torch.tensor([[1] * 9 + [0], [0] * 5 + [2] * 5])
     s, o, r = model.simulate(act)
     assert s.shape == (2, 10, 1) and o.shape == (2, 10, 3) and r.shape == (2, 10)
@@ -193,3 +195,21 @@ def test_net_input_scale_and_checkpoints_from_before_it():
     assert ModelConfig.from_saved(legacy).net_input_scale == 1.0
     with pytest.raises(ValueError, match="net_input_scale"):
         ModelConfig(net_input_scale=0.0)
+
+
+def test_reward_min_log_var_bounds_the_reward_scale_alone():
+    model, _ = build(ModelConfig(latent_dim=1, reward_min_log_var=-4.0), GuideConfig())
+    with torch.no_grad():  # every log-variance head far below both bounds
+        model.reward[-1].bias[1] = -50.0
+        model.observation[-1].bias[3:] = -50.0
+        model.reward[-1].weight[1].zero_()
+        model.observation[-1].weight[3:].zero_()
+    s, a = torch.zeros(4, 1), torch.tensor([0, 1, 2, 0])
+    assert torch.allclose(model.reward_params(s, a)[1], torch.full((4,), math.exp(-2.0)))
+    assert torch.allclose(model.observation_params(s)[1], torch.full((4, 3), math.exp(-4.5)))  # min_log_var -9
+    maps = model.emission_maps(s[:2])
+    assert torch.allclose(maps[3], torch.full((3, 2), math.exp(-2.0), dtype=torch.float64))  # what the guide and grid read
+    legacy = {k: v for k, v in ModelConfig(reward_min_log_var=-4.0).to_dict().items() if k != "reward_min_log_var"}
+    assert ModelConfig.from_saved(legacy).reward_min_log_var is None
+    with pytest.raises(ValueError, match="reward_min_log_var"):
+        ModelConfig(reward_min_log_var=-10.0)

@@ -52,6 +52,12 @@ class ModelConfig:
     clamp_transition: bool = True  # clamp the transition's variance (False: only observation, reward)
     min_log_var: float = -9.0  # always-on numerical bounds, identical in both views
     max_log_var: float = 6.0
+    # the reward's own lower bound on its log-variance (-4.605: sd 0.1, the observations' noise);
+    # None: min_log_var. The task's rewards are deterministic, so a free variance falls to min_log_var
+    # (sd 0.011), where a reward map a few hundredths off decides which half of the world an episode
+    # is in. Bounded at sd 0.1 the guide's gap met 0.5 on 7 seeds of 7 but joint SVI lost doors on 3
+    # of them (1 without), so it is off by default (docs/findings.md#the-rewards-variance)
+    reward_min_log_var: float | None = None
     init_prior_std: float = 5.0
     # the observation and reward nets read s / net_input_scale: a ReLU net's first-layer kinks start
     # within a few units of 0, so on the latent's scale (positions +-15 at init_prior_std 5) features
@@ -78,6 +84,9 @@ class ModelConfig:
             raise ValueError(f"clamp_mode must be 'fix' or 'floor', got {self.clamp_mode!r}")
         if not self.min_log_var < self.max_log_var:
             raise ValueError("min_log_var must be below max_log_var")
+        if self.reward_min_log_var is not None and not self.min_log_var <= self.reward_min_log_var < self.max_log_var:
+            raise ValueError(f"reward_min_log_var must be None or in [min_log_var, max_log_var) = [{self.min_log_var}, {self.max_log_var}), "
+                             f"got {self.reward_min_log_var}")
         if not self.net_input_scale > 0:
             raise ValueError(f"net_input_scale must be > 0, got {self.net_input_scale}")
         if self.hidden_dim < 1 or self.transition_hidden < 1:
@@ -92,13 +101,14 @@ class ModelConfig:
     def from_saved(cls, d: dict) -> "ModelConfig":
         """The configuration a checkpoint was trained with; fields it predates keep the behaviour
         of its time (the raw latent, a learned prior, one clamp value), not today's defaults."""
-        return cls(**{"net_input_scale": 1.0, "learn_prior": True, "clamp_transition_log_var": None, **d})
+        return cls(**{"net_input_scale": 1.0, "learn_prior": True, "clamp_transition_log_var": None, "reward_min_log_var": None, **d})
 
 
-def clamped_scale(log_var: torch.Tensor, clamp_on: torch.Tensor | None, config: ModelConfig, transition: bool = False) -> torch.Tensor:
+def clamped_scale(log_var: torch.Tensor, clamp_on: torch.Tensor | None, config: ModelConfig, transition: bool = False,
+                  reward: bool = False) -> torch.Tensor:
     """``exp(log_var / 2)`` with the paper's early clamp mixed in by ``clamp_on`` (0. or 1.) and the
     always-on bounds. The one rule for the model's plain-torch and Pyro views, and the guide;
-    ``transition`` selects the transition's clamp value."""
+    ``transition`` selects the transition's clamp value, ``reward`` the reward's lower bound."""
     if clamp_on is not None:
         value = config.clamp_log_var
         if transition and config.clamp_transition_log_var is not None:
@@ -108,7 +118,8 @@ def clamped_scale(log_var: torch.Tensor, clamp_on: torch.Tensor | None, config: 
         else:
             clamped = log_var.clamp_min(value)
         log_var = clamp_on * clamped + (1 - clamp_on) * log_var
-    return torch.exp(0.5 * log_var.clamp(config.min_log_var, config.max_log_var))
+    low = config.reward_min_log_var if reward and config.reward_min_log_var is not None else config.min_log_var
+    return torch.exp(0.5 * log_var.clamp(low, config.max_log_var))
 
 
 def emission_at(maps: tuple[torch.Tensor, ...], idx: torch.Tensor, obs: torch.Tensor, act: torch.Tensor,
@@ -214,7 +225,8 @@ class DelipModel(nn.Module):
 
     def scale_from_log_var(self, log_var: torch.Tensor, part: str) -> torch.Tensor:
         """Standard deviation of ``part``'s distribution from a log-variance (clamp, then bounds)."""
-        return clamped_scale(log_var, self.clamp_on[CLAMP_PARTS.index(part)], self.config, transition=part == "transition")
+        return clamped_scale(log_var, self.clamp_on[CLAMP_PARTS.index(part)], self.config, transition=part == "transition",
+                             reward=part == "reward")
 
     # ---- plain torch view (used by simulators; no Pyro) ------------------------------------
     def prior_params(self) -> tuple[torch.Tensor, torch.Tensor]:
