@@ -31,10 +31,11 @@ from delip_pyro.inference.loading import load_model_and_guide
 from delip_pyro.posterior import log_marginal_likelihood
 
 
-def position_errors(model, guide, data: TrajectoryDataset, top: int) -> dict:
+def position_errors(model, guide, data: TrajectoryDataset, top: int, tensors: tuple | None = None) -> dict:
     """Per episode, the squared error of the aligned exact posterior mean and of the guide's mean
-    path: the R^2 of each, and the share of its shortfall the worst ``top`` episodes carry."""
-    obs, act, rew = data_tensors(data)
+    path: the R^2 of each, and the share of its shortfall the worst ``top`` episodes carry
+    (``tensors``: ``data_tensors(data)``, if the caller has them)."""
+    obs, act, rew = tensors or data_tensors(data)
     x = data.positions.reshape(len(act), -1).astype(np.float64)
     with torch.no_grad():
         guide_states = guide.sample_states(obs, act, rew if guide.config.reward_input else None, mean=True)
@@ -80,7 +81,7 @@ def episode_gaps(path: str, seed: int, episodes: int, particles: int, top: int, 
         "gap_without_wall_starts": float(gap[~at_wall].mean()),
         "worst": [{"episode": int(i), "x0": round(float(x0[i]), 2), "gap": round(float(gap[i]), 2),
                    "iwae_gap": round(float(exact[i] - iwae[i]), 2)} for i in worst],
-        "position": position_errors(model, guide, data, top),
+        "position": position_errors(model, guide, data, top, (obs, act, rew)),
     }
 
 

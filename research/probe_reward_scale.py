@@ -56,16 +56,20 @@ def scale_rows(path: str, seed: int, episodes: int, floors: list[float], top: in
     obs, act, rew = data_tensors(data)
     x = data.positions.astype(np.float64)
     grid = exact_grid(model, torch.tensor([[-env.x_max], [env.x_max]]))
-    gamma, _ = posterior(model, grid, obs, act, rew)
-    coef = align((gamma @ grid).numpy()[..., None], data.positions).position_coef
+    trained = posterior(model, grid, obs, act, rew)
+    mean = (trained[0] @ grid).numpy()
+    coef = align(mean[..., None], data.positions).position_coef
     true_half = np.sign(coef[0] * grid.numpy() + coef[1])[None, None, :] == np.sign(x)[..., None]  # [N, T, G]
-    worst = np.argsort(-(((gamma @ grid).numpy() * coef[0] + coef[1] - x) ** 2).mean(1))[:top]
+    worst = np.argsort(-((mean * coef[0] + coef[1] - x) ** 2).mean(1))[:top]
     rows = []
     for floor in [*floors, None]:
-        if floor is not None:
-            model.reward_params = floored(model, floor)
-        gamma, ll = posterior(model, grid, obs, act, None if floor is None else rew)
-        model.__dict__.pop("reward_params", None)
+        if floor == 0:  # the trained model's own sd
+            gamma, ll = trained
+        else:
+            if floor is not None:
+                model.reward_params = floored(model, floor)
+            gamma, ll = posterior(model, grid, obs, act, None if floor is None else rew)
+            model.__dict__.pop("reward_params", None)
         r2 = align((gamma @ grid).numpy()[..., None], data.positions).r2
         mass = (gamma.numpy() * true_half).sum(-1).mean(1)
         rows.append({"model": path, "seed": seed, "reward_sd_floor": "no rewards" if floor is None else floor, "exact_r2": round(r2, 4),
