@@ -5,6 +5,9 @@ Prints one JSON line per (variant, epoch).
 
     python research/probe_svi_drift.py --seed 2 --variants joint clamp_all lr1e-3 iwae4 --epochs 2 --out runs/drift
     python research/probe_svi_drift.py --seed 0 --layout second --variants joint --epochs 6 --out runs/drift_second
+    python research/probe_svi_drift.py --seed 0 --from runs/first0/seed0.pt --variants joint rbound0.1 --epochs 2 --out runs/late
+
+``--from`` continues a trained checkpoint (its epochs count on from the checkpoint's) instead of the start.
 
 Measured: docs/findings.md#does-joint-svi-keep-the-model.
 """
@@ -77,6 +80,11 @@ VARIANTS = {
     "tr_logvar-5": {"transition_log_var": -5.0},
     "tr_logvar-3": {"transition_log_var": -3.0},
     "tr_logvar-5_free": {"transition_log_var": -5.0, "freeze_transition_epochs": 0},
+    # the reward's log-variance bounded below (ModelConfig.reward_min_log_var) in the copy: with --from
+    # a trained checkpoint, a bound that comes only after the maps have formed
+    "rbound0.1": {"model": {"reward_min_log_var": -4.605}},
+    "rbound0.05": {"model": {"reward_min_log_var": -5.991}},
+    "rbound0.03": {"model": {"reward_min_log_var": -7.013}},
 }
 
 
@@ -178,6 +186,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/drift")
     p.add_argument("--layout", choices=sorted(LAYOUTS), default="task", help="the task's doors, or doors at -9, -2, 5, 10 with the goal at index 3")
     p.add_argument("--grid", default="{}", help="JSON of GridEMConfig overrides (the start)")
+    p.add_argument("--from", dest="source", default=None, help="continue this trained checkpoint instead of the start")
     args = p.parse_args(argv)
     env = layout(args.layout)
     grid = GridEMConfig(**json.loads(args.grid))
@@ -187,10 +196,13 @@ def main(argv=None) -> int:
     data = collect_random(8000, seed=args.seed, config=env)
     held = collect_random(300, seed=HELDOUT_SEED_OFFSET + args.seed, config=env)
     start = out / "start.pt"
-    if not start.exists():  # the start alone: delip train's, saved before any SVI step
+    if args.source:
+        shutil.copy(args.source, start)
+    elif not start.exists():  # the start alone: delip train's, saved before any SVI step
         Trainer(data, out / "partial.pt", args.seed, progress=False, force=True, grid_config=grid).save()
         shutil.move(out / "partial.pt", start)
-    print(json.dumps({"seed": args.seed, "variant": "start", "epoch": 0, **judge(start, held, args.seed)}), flush=True)
+    first = torch.load(start, weights_only=False)["epoch"] if args.source else 0
+    print(json.dumps({"seed": args.seed, "variant": "start", "epoch": first, **judge(start, held, args.seed)}), flush=True)
     for v in args.variants:
         ck = out / f"{v}.pt"
         shutil.copy(start, ck)
@@ -215,7 +227,7 @@ def main(argv=None) -> int:
             trainer = type("T", (_SlowMeansTrainer,), {"means_step": train.pop("means_step")})
         if "exact_guide_weight" in train:
             trainer = type("T", (_ExactGuideTermTrainer,), {"exact_guide_weight": train.pop("exact_guide_weight")})
-        for epoch in range(1, args.epochs + 1):
+        for epoch in range(first + 1, first + args.epochs + 1):
             tr = trainer(data, ck, args.seed, config=TrainConfig(max_steps=0, max_epochs=epoch, checkpoint_every=1, **train), progress=False, resume=True)
             tr.run()
             print(json.dumps({"seed": args.seed, "variant": v, "epoch": epoch, "step": tr.step, **judge(ck, held, args.seed)}), flush=True)
