@@ -15,6 +15,7 @@ from delip_pyro.envs import DoorsPOMDP
 from delip_pyro.inference.init.grid_em import (
     AnchorError,
     GridEMConfig,
+    cell_variances,
     GridEMError,
     LandmarkWarning,
     emission_log_density,
@@ -64,6 +65,35 @@ def test_emission_log_density_matches_the_normal_densities():
     want = want_o + torch.distributions.Normal(r_map.T[act], 0.3).log_prob(rew[..., None])
     assert torch.allclose(emission_log_density(obs, act, rew, o_map, r_map, 0.3), want)
     assert torch.allclose(emission_log_density(obs, act, None, o_map, None, 0.3), want_o)  # reward-free
+
+
+def test_cell_variances_are_the_posterior_weighted_spread_per_cell():
+    g = torch.Generator().manual_seed(1)
+    obs, rew = torch.randn(5, 7, 3, generator=g, dtype=D64), torch.randn(5, 7, generator=g, dtype=D64)
+    act = torch.randint(0, 3, (5, 7), generator=g)
+    gamma = torch.softmax(torch.randn(5, 7, 4, generator=g, dtype=D64), -1)
+    o_map, r_map = torch.randn(4, 3, generator=g, dtype=D64), torch.randn(4, 3, generator=g, dtype=D64)
+    o_var, r_var = cell_variances(gamma, obs, act, rew, o_map, r_map, 3, prior_var=0.5, pseudo=0.0)
+    want_o = (gamma[..., None] * (obs[:, :, None, :] - o_map).square()).sum((0, 1)) / gamma.sum((0, 1))[:, None]
+    assert torch.allclose(o_var, want_o)
+    for a in range(3):
+        w = gamma * (act == a)[..., None]
+        want_r = (w * (rew[..., None] - r_map[:, a]).square()).sum((0, 1)) / w.sum((0, 1))
+        assert torch.allclose(r_var[:, a], want_r)
+    # pseudo counts pull a cell that is never visited to prior_var
+    gamma[..., 0] = 0.0
+    assert torch.allclose(cell_variances(gamma, obs, act, None, o_map, None, 3, prior_var=0.5)[0][0], torch.full((3,), 0.5, dtype=D64))
+
+
+def test_the_fit_reports_its_variances_per_cell():
+    # at the task's maps, the door signal varies by the observation noise away from the door edges
+    config = GridEMConfig(learn_moves=False, iters=2, walls_at=0, smooth_start=0.0, clip=15.0)
+    data, grid, fit = _fit_from_the_task_maps(150, 0, config, moves=(-1.0, 1.0, 0.0))
+    inside = (grid.abs() > 1.5) & (grid.abs() < 4.5) & (fit.occupancy > 100)  # between the doors at -6 and 6
+    noise = data.env_config.obs_noise**2
+    assert fit.o_var.shape == fit.o_map.shape and fit.r_var.shape == fit.r_map.shape
+    assert torch.allclose(fit.o_var[inside, 2], torch.full_like(fit.o_var[inside, 2], noise), rtol=0.5)
+    assert (fit.r_var[inside] < 0.1 * noise).all()  # the task's rewards are deterministic there
 
 
 def test_config_rejects_bad_settings_by_name():

@@ -40,6 +40,30 @@ def test_regression_puts_the_maps_into_the_nets(latent_dim):
             assert (model.observation_params(s)[0][:, 2] > 0.5).all()
 
 
+def test_regression_can_put_the_fits_variances_into_the_nets():
+    env = collect_random(1, seed=0, n_steps=2).env_config
+    fit = _true_fit(env)
+    G = len(fit.grid)
+    fit.o_var = torch.full((G, 3), 0.01, dtype=torch.float64)
+    fit.o_var[:, 2] = torch.where(fit.grid.abs() < 10, 0.04, 0.01)  # the door signal wider in the middle
+    fit.r_var = torch.full((G, 3), 1e-6, dtype=torch.float64)  # below the model's bound (-9)
+    model = DelipModel(ModelConfig())
+    torch.manual_seed(0)
+    regress_maps(model, fit, InitConfig(regress_steps=1500, variances="fit"), seed=0)
+    with torch.no_grad():
+        s = torch.tensor([[-13.0], [0.0], [13.0]])
+        o_scale = model.observation_params(s)[1]
+        r_scale = model.reward_params(s, torch.tensor([2, 2, 2]))[1]
+    assert torch.allclose(o_scale[:, 0], torch.full((3,), 0.1), rtol=0.25)
+    assert o_scale[1, 2] > 1.5 * o_scale[0, 2] and o_scale[1, 2] > 1.5 * o_scale[2, 2]
+    assert (r_scale < 0.03).all()  # at the model's bound, sd 0.011
+    fit.r_var = None
+    with pytest.raises(InitializationError, match="init variances 'fit' needs a grid fit with its variances per cell"):
+        regress_maps(model, fit, InitConfig(regress_steps=1, variances="fit"))
+    with pytest.raises(InitializationError, match="init variances must be 'clamp' or 'fit', got 'free'"):
+        InitConfig(variances="free")
+
+
 def test_set_transition_uses_the_moves_on_the_first_coordinate():
     model = DelipModel(ModelConfig(latent_dim=2))
     set_transition(model, (0.9, -1.1, 0.05))
@@ -118,6 +142,22 @@ def test_trainer_starts_from_the_grid_fit_and_resumes_without_refitting(data, tm
     fresh = _trainer(data, tmp_path / "again.pt", max_epochs=2)  # same seed, same start, same run
     fresh.run()
     assert fresh.history[-1]["heldout_elbo_per_step"] == pytest.approx(resumed.history[-1]["heldout_elbo_per_step"], rel=1e-5)
+
+
+def test_a_start_with_the_fits_variances_fits_the_guide_to_that_model(data, tmp_path):
+    from dataclasses import replace
+
+    from delip_pyro.inference.model import CLAMP_PARTS
+
+    tr = _trainer(data, tmp_path / "v.pt", init=replace(FAST_INIT, variances="fit", regress_steps=600))
+    # the guide's start saw the emission variances unclamped; the transition ran under its clamp
+    on = dict(zip(CLAMP_PARTS, tr.model.clamp_on.tolist()))
+    assert on["observation"] == 0.0 and on["reward"] == 0.0 and on["transition"] == 1.0
+    with torch.no_grad():
+        _, r_scale = tr.model.reward_params(torch.zeros(1, 1), torch.tensor([2]))  # "open" mid-corridor: reward 0
+    assert float(r_scale) < 0.1  # the clamp would give 0.22
+    tr.run()  # training then lifts the clamps by its schedule
+    assert tr.model.clamp_on.sum() == 0.0
 
 
 def test_pretraining_without_rewards_starts_from_the_grid_fit(data, tmp_path):

@@ -138,6 +138,24 @@ def m_step(gamma, obs, act, rew, prior_o, prior_r, n_actions: int, pseudo: float
     return o_map, r_map
 
 
+def cell_variances(gamma, obs, act, rew, o_map, r_map, n_actions: int, prior_var: float,
+                   pseudo: float = 1.0) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Posterior-weighted variances per cell about the maps ``o_map [G, K]``, ``r_map [G, A]``, from
+    ``gamma [B, T, G]``: ``(o_var [G, K], r_var [G, A] or None)``, the variance's M-step; ``pseudo``
+    counts of ``prior_var`` keep rarely visited cells defined."""
+    def spread(weights, x, loc):  # sum of weights * (x - loc)^2 per cell, from the first two moments
+        return (weights(x.square()) - 2 * loc * weights(x) + loc.square() * weights(torch.ones_like(x))).clamp_min(0)
+
+    o_sq = spread(lambda x: torch.einsum("btg,btk->gk", gamma, x), obs, o_map)
+    o_var = (o_sq + pseudo * prior_var) / (gamma.sum((0, 1))[:, None] + pseudo)
+    if rew is None:
+        return o_var, None
+    onehot = torch.nn.functional.one_hot(act, n_actions).to(gamma.dtype)
+    r_sq = spread(lambda x: torch.einsum("btg,bta,bt->ga", gamma, onehot, x), rew, r_map)
+    r_var = (r_sq + pseudo * prior_var) / (torch.einsum("btg,bta->ga", gamma, onehot) + pseudo)
+    return o_var, r_var
+
+
 def blur(grid: torch.Tensor, values: torch.Tensor | None, width: float) -> torch.Tensor | None:
     """``values [G, K]`` smoothed along the grid by a normalised Gaussian kernel of ``width``."""
     if values is None or width <= 0:
@@ -356,6 +374,10 @@ class GridFit:
     # how they were chosen: "given" (GridEMConfig.landmarks), "found" or "none found" (find_landmarks),
     # with find_landmarks' report (the persistence per channel and action); None when the fit is not anchored
     landmark_search: dict | None = None
+    # the variances per cell about the final maps under the final posterior (:func:`cell_variances`):
+    # what an M-step of the variances would set; the fit itself holds every one at config.log_var
+    o_var: torch.Tensor | None = None  # [G, K]
+    r_var: torch.Tensor | None = None  # [G, A]
 
 
 def fit_grid_em(
@@ -439,8 +461,9 @@ def fit_grid_em(
         if log:
             log(f"grid EM iteration {it + 1}/{config.iters}: log p per step {history[-1]:.4f}, moves {[round(m, 2) for m in moves]}")
     ll, gamma = smooth(log_p0, P, emission_log_density(obs, act, rew, o_map, r_map, sd), act)
+    o_var, r_var = cell_variances(gamma, obs, act, rew, o_map, r_map, A, sd**2)
     return GridFit(grid, o_map, r_map, moves, gamma.sum((0, 1)), history, float(ll.mean() / act.shape[1]), distance,
-                   time.perf_counter() - t0, config.landmarks if config.anchored() else None, landmark_search)
+                   time.perf_counter() - t0, config.landmarks if config.anchored() else None, landmark_search, o_var, r_var)
 
 
 def _unanchored(config: GridEMConfig, search: dict | None, error: AnchorError, log) -> tuple[GridEMConfig, dict]:

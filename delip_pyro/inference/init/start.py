@@ -61,12 +61,21 @@ class InitConfig:
     # initial value, sd 0.22, which SVI otherwise takes up when the clamp lifts: the gap was larger
     # on 5 seeds of 5, docs/findings.md#the-transitions-variance-after-the-start)
     transition_log_var: float | None = None
+    # what the observation and reward nets' log-variances learn from the fit: "clamp", the clamp value
+    # every cell's variance was held at (ModelConfig.clamp_log_var); "fit", the fit's variance per
+    # cell (GridFit.o_var, r_var, within the model's bounds), and the guide's start then fits that
+    # model's posterior. Measured (docs/findings.md#the-starts-own-variances): "fit" gave seed 8 a start
+    # with every door and 5.7 nats per step, but a guide 52 nats per step below it, and joint SVI
+    # fell to 2.3-2.5; on small data it overfits
+    variances: Literal["clamp", "fit"] = "clamp"
 
     def __post_init__(self) -> None:
         if self.method not in ("random", "grid-em"):
             raise InitializationError(f"init method must be 'random' or 'grid-em', got {self.method!r}")
         if self.guide_start not in ("exact", "sleep"):
             raise InitializationError(f"init guide_start must be 'exact' or 'sleep', got {self.guide_start!r}")
+        if self.variances not in ("clamp", "fit"):
+            raise InitializationError(f"init variances must be 'clamp' or 'fit', got {self.variances!r}")
         if self.exact_targets not in ("auto", "paths+messages", "messages"):
             raise InitializationError(f"init exact_targets must be 'auto', 'paths+messages' or 'messages', got {self.exact_targets!r}")
         if self.exact_points < 8 or self.exact_draws < 1:
@@ -105,9 +114,9 @@ def _interp(grid: torch.Tensor, values: torch.Tensor, x: torch.Tensor) -> torch.
 
 def regress_maps(model: DelipModel, fit: GridFit, config: InitConfig, seed: int = 0) -> dict:
     """Fit the observation (and, if the fit has rewards, the reward) net's means to the grid maps,
-    their log-variances to the clamp value, at positions drawn uniformly over the grid and a margin;
-    latent coordinates beyond the first are drawn from the prior, so the nets learn to ignore them.
-    Returns the final root-mean-square errors."""
+    their log-variances to the clamp value or the fit's own (``config.variances``), at positions drawn
+    uniformly over the grid and a margin; latent coordinates beyond the first are drawn from the
+    prior, so the nets learn to ignore them. Returns the final root-mean-square errors."""
     gen = torch.Generator().manual_seed(seed)
     grid = fit.grid.float()
     o_map = fit.o_map.float()
@@ -117,19 +126,19 @@ def regress_maps(model: DelipModel, fit: GridFit, config: InitConfig, seed: int 
     opt = torch.optim.Adam(params, lr=config.regress_lr)
     lo, hi = float(grid[0]) - config.regress_margin, float(grid[-1]) + config.regress_margin
     prior_loc, prior_scale = (p.detach() for p in model.prior_params())
-    target_log_var = model.config.clamp_log_var
+    o_lv, r_lv = _log_var_maps(model, fit, config)
     n = 512
     for _ in range(config.regress_steps):
         x = lo + (hi - lo) * torch.rand(n, generator=gen)
         s = prior_loc + prior_scale * torch.randn(n, D, generator=gen)
         s[:, 0] = x
         out = model.observation(s / model.config.net_input_scale)
-        loss = F.mse_loss(out[:, :K], _interp(grid, o_map, x)) + 0.01 * F.mse_loss(out[:, K:], torch.full_like(out[:, K:], target_log_var))
+        loss = F.mse_loss(out[:, :K], _interp(grid, o_map, x)) + 0.01 * F.mse_loss(out[:, K:], _interp(grid, o_lv, x))
         if r_map is not None:
             a = torch.randint(0, A, (n,), generator=gen)
             rout = model.reward(torch.cat([s / model.config.net_input_scale, F.one_hot(a, A).float()], -1))
             target = _interp(grid, r_map, x).gather(1, a[:, None])[:, 0]
-            loss = loss + F.mse_loss(rout[:, 0], target) + 0.01 * F.mse_loss(rout[:, 1], torch.full_like(target, target_log_var))
+            loss = loss + F.mse_loss(rout[:, 0], target) + 0.01 * F.mse_loss(rout[:, 1], _interp(grid, r_lv, x).gather(1, a[:, None])[:, 0])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -143,6 +152,20 @@ def regress_maps(model: DelipModel, fit: GridFit, config: InitConfig, seed: int 
             r_pred = model.reward_params(s.repeat_interleave(A, 0), a)[0].reshape(len(grid), A)
             r_err = float(((r_pred - r_map) ** 2).mean().sqrt())
     return {"observation_rmse": o_err, "reward_rmse": r_err}
+
+
+def _log_var_maps(model: DelipModel, fit: GridFit, config: InitConfig) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The log-variances the nets learn per grid cell, ``([G, K], [G, A] or None)``: the clamp value,
+    or (``config.variances="fit"``) the fit's variances within the model's bounds."""
+    shape_o, shape_r = fit.o_map.shape, None if fit.r_map is None else fit.r_map.shape
+    if config.variances == "clamp":
+        v = model.config.clamp_log_var
+        return torch.full(shape_o, v), None if shape_r is None else torch.full(shape_r, v)
+    if fit.o_var is None or (shape_r is not None and fit.r_var is None):
+        raise InitializationError("init variances 'fit' needs a grid fit with its variances per cell (GridFit.o_var, r_var)")
+    lo, hi = model.config.min_log_var, model.config.max_log_var
+    o_lv = fit.o_var.log().clamp(lo, hi).float()
+    return o_lv, None if shape_r is None else fit.r_var.log().clamp(lo, hi).float()
 
 
 def transition_log_var(model: DelipModel, config: InitConfig) -> float | None:
