@@ -65,8 +65,8 @@ class InitConfig:
     # every cell's variance was held at (ModelConfig.clamp_log_var); "fit", the fit's variance per
     # cell (GridFit.o_var, r_var, within the model's bounds), and the guide's start then fits that
     # model's posterior. Measured (docs/findings.md#the-starts-own-variances): "fit" gave seed 8 a start
-    # with every door and 5.7 nats per step, but a guide 52 nats per step below it, and joint SVI
-    # fell to 2.3-2.5; on small data it overfits
+    # with every door and 5.7 nats per step, but a guide 47-68 nats per step below such starts, and
+    # joint SVI fell to 2.3-2.9; on small data it overfits
     variances: Literal["clamp", "fit"] = "clamp"
 
     def __post_init__(self) -> None:
