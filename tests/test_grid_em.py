@@ -42,12 +42,12 @@ def _log_p0(grid):
     return torch.log_softmax(torch.distributions.Normal(0.0, 5.0).log_prob(grid), 0)
 
 
-def _fit_from_the_task_maps(episodes: int, seed: int, config: GridEMConfig, moves):
+def _fit_from_the_task_maps(episodes: int, seed: int, config: GridEMConfig, moves, **kw):
     """``(data, grid, fit)``: grid EM on fresh episodes, started at the task's own maps."""
     data = collect_random(episodes, seed=seed)
     obs, act, rew = _tensors(data)
     grid = config.grid()
-    fit = fit_grid_em(obs, act, rew, _log_p0(grid), config, moves=moves, start_maps=_task_maps(grid, data.env_config))
+    fit = fit_grid_em(obs, act, rew, _log_p0(grid), config, moves=moves, start_maps=_task_maps(grid, data.env_config), **kw)
     return data, grid, fit
 
 
@@ -88,10 +88,11 @@ def test_cell_variances_are_the_posterior_weighted_spread_per_cell():
 def test_the_fit_reports_its_variances_per_cell():
     # at the task's maps, the door signal varies by the observation noise away from the door edges
     config = GridEMConfig(learn_moves=False, iters=2, walls_at=0, smooth_start=0.0, clip=15.0)
-    data, grid, fit = _fit_from_the_task_maps(150, 0, config, moves=(-1.0, 1.0, 0.0))
+    data, grid, fit = _fit_from_the_task_maps(150, 0, config, moves=(-1.0, 1.0, 0.0), with_variances=True)
     inside = (grid.abs() > 1.5) & (grid.abs() < 4.5) & (fit.occupancy > 100)  # between the doors at -6 and 6
     noise = data.env_config.obs_noise**2
     assert fit.o_var.shape == fit.o_map.shape and fit.r_var.shape == fit.r_map.shape
+    assert fit_grid_em(*_tensors(data), _log_p0(grid), config, moves=(-1.0, 1.0, 0.0)).o_var is None  # only when asked
     assert torch.allclose(fit.o_var[inside, 2], torch.full_like(fit.o_var[inside, 2], noise), rtol=0.5)
     assert (fit.r_var[inside] < 0.1 * noise).all()  # the task's rewards are deterministic there
 

@@ -141,18 +141,17 @@ def m_step(gamma, obs, act, rew, prior_o, prior_r, n_actions: int, pseudo: float
 def cell_variances(gamma, obs, act, rew, o_map, r_map, n_actions: int, prior_var: float,
                    pseudo: float = 1.0) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Posterior-weighted variances per cell about the maps ``o_map [G, K]``, ``r_map [G, A]``, from
-    ``gamma [B, T, G]``: ``(o_var [G, K], r_var [G, A] or None)``, the variance's M-step; ``pseudo``
-    counts of ``prior_var`` keep rarely visited cells defined."""
-    def spread(weights, x, loc):  # sum of weights * (x - loc)^2 per cell, from the first two moments
-        return (weights(x.square()) - 2 * loc * weights(x) + loc.square() * weights(torch.ones_like(x))).clamp_min(0)
-
-    o_sq = spread(lambda x: torch.einsum("btg,btk->gk", gamma, x), obs, o_map)
-    o_var = (o_sq + pseudo * prior_var) / (gamma.sum((0, 1))[:, None] + pseudo)
+    ``gamma [B, T, G]``: ``(o_var [G, K], r_var [G, A] or None)``, the variances' M-step from the
+    first two moments; ``pseudo`` counts of ``prior_var`` keep rarely visited cells defined."""
+    w = gamma.sum((0, 1))[:, None]
+    o_sq = torch.einsum("btg,btk->gk", gamma, obs.square()) - 2 * o_map * torch.einsum("btg,btk->gk", gamma, obs) + o_map.square() * w
+    o_var = (o_sq.clamp_min(0) + pseudo * prior_var) / (w + pseudo)
     if rew is None:
         return o_var, None
     onehot = torch.nn.functional.one_hot(act, n_actions).to(gamma.dtype)
-    r_sq = spread(lambda x: torch.einsum("btg,bta,bt->ga", gamma, onehot, x), rew, r_map)
-    r_var = (r_sq + pseudo * prior_var) / (torch.einsum("btg,bta->ga", gamma, onehot) + pseudo)
+    wa = torch.einsum("btg,bta->ga", gamma, onehot)
+    r1, r2 = (torch.einsum("btg,bta,bt->ga", gamma, onehot, x) for x in (rew, rew.square()))
+    r_var = ((r2 - 2 * r_map * r1 + r_map.square() * wa).clamp_min(0) + pseudo * prior_var) / (wa + pseudo)
     return o_var, r_var
 
 
@@ -393,13 +392,15 @@ def fit_grid_em(
     log: Callable[[str], None] | None = None,
     on_iteration: Callable[[int, float, tuple], None] | None = None,
     n_actions: int = N_ACTIONS,
+    with_variances: bool = False,
 ) -> GridFit:
     """Baum-Welch for ``obs [B, T, K]`` (float64), ``act [B, T]``, ``rew [B, T]`` or None, with the
     latent's initial distribution ``log_p0 [G]`` on ``config.grid()``. ``moves`` are the shifts per
     action (with ``learn_moves``, where they start; None: random); ``start_maps`` replace the configured start;
     ``episodes_at(it)`` may choose a mask ``[B]`` of the episodes each iteration fits; ``log`` gets
     a line per iteration, ``on_iteration(it, log-likelihood per step, moves)`` a call. ``n_actions``
-    sizes the random moves when ``moves`` is None.
+    sizes the random moves when ``moves`` is None. ``with_variances`` also reports the variances per
+    cell (:func:`cell_variances`, ``GridFit.o_var`` and ``r_var``).
 
     With ``config.landmarks`` None the landmarks are found in ``obs`` (:func:`find_landmarks`);
     where no pair qualifies, the fit falls back to the unanchored flat start (no rebuild, as
@@ -461,7 +462,7 @@ def fit_grid_em(
         if log:
             log(f"grid EM iteration {it + 1}/{config.iters}: log p per step {history[-1]:.4f}, moves {[round(m, 2) for m in moves]}")
     ll, gamma = smooth(log_p0, P, emission_log_density(obs, act, rew, o_map, r_map, sd), act)
-    o_var, r_var = cell_variances(gamma, obs, act, rew, o_map, r_map, A, sd**2)
+    o_var, r_var = cell_variances(gamma, obs, act, rew, o_map, r_map, A, sd**2) if with_variances else (None, None)
     return GridFit(grid, o_map, r_map, moves, gamma.sum((0, 1)), history, float(ll.mean() / act.shape[1]), distance,
                    time.perf_counter() - t0, config.landmarks if config.anchored() else None, landmark_search, o_var, r_var)
 

@@ -238,7 +238,7 @@ def initialize_from_grid_em(
 
         try:
             fit = fit_grid_em(obs, act, rew, log_p0, grid_config, seed=seed, log=log, on_iteration=on_iteration,
-                              n_actions=model.n_actions)
+                              n_actions=model.n_actions, with_variances=config.variances == "fit")
         except ValueError as e:
             raise InitializationError(f"grid-em start: {e}") from None
     t1 = time.perf_counter()
