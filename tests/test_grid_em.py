@@ -15,9 +15,9 @@ from delip_pyro.envs import DoorsPOMDP
 from delip_pyro.inference.init.grid_em import (
     AnchorError,
     GridEMConfig,
-    cell_variances,
     GridEMError,
     LandmarkWarning,
+    cell_variances,
     emission_log_density,
     find_landmarks,
     fit_grid_em,
