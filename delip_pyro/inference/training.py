@@ -493,11 +493,8 @@ class Trainer:
         """The grid-EM start (:mod:`delip_pyro.inference.init.start`); its time counts against the budget."""
         t0 = time.perf_counter()
         # the start's model and guide have every variance at its clamp (the paper's early training):
-        # the guide's start, exact or sleep, was measured so (docs/findings.md#does-the-guide-localise).
-        # With the fit's own emission variances (InitConfig.variances "fit") those are not clamped
+        # the guide's start, exact or sleep, was measured so (docs/findings.md#does-the-guide-localise)
         self.model.set_variance_clamp(True)
-        if self.init_config.variances == "fit":
-            self.model.set_variance_clamp(False, parts=("observation", "reward"))
         self.guide.set_variance_clamp(True)
         try:
             self.init_report = initialize_from_grid_em(

@@ -219,7 +219,9 @@ def initialize_from_grid_em(
 ) -> dict:
     """Start ``model`` and ``guide`` from a grid-EM fit of ``observations [N, T, 3]``, ``actions [N, T]``,
     ``rewards [N, T]`` or None (the first ``config.episodes``). The model's variance clamp should be
-    set as training will begin, since the guide's sleep phase simulates from it. Returns a report
+    set as training will begin, since the guide's sleep phase simulates from it; with
+    ``config.variances="fit"`` the start lifts it for the observation and reward nets, whose
+    variances are then the fit's. Returns a report
     (moves, landmark distance, regression errors, the sleep loss, seconds per stage)."""
     tr_log_var = transition_log_var(model, config)
     _check_log_var(model, tr_log_var)  # before the minutes of grid EM
@@ -244,6 +246,8 @@ def initialize_from_grid_em(
     t1 = time.perf_counter()
     set_transition(model, fit.moves, grid_config.half_width, tr_log_var)
     errors = regress_maps(model, fit, config, seed=seed)
+    if config.variances == "fit":  # the guide's start fits the posterior of the model with those variances
+        model.set_variance_clamp(False, parts=("observation", "reward"))
     t2 = time.perf_counter()
     torch.manual_seed(seed)
     guide_losses = _start_guide(model, guide, observations, actions, rewards, config, seed, progress)
