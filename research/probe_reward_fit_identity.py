@@ -20,10 +20,9 @@ from pathlib import Path
 import torch
 
 from delip_pyro.checkpoint import load_checkpoint
-from delip_pyro.experiments.methods import _delip_init, _delip_train_config, preset, training_data
+from delip_pyro.experiments.methods import delip_trainer, preset, training_data
 from delip_pyro.experiments.sweep import Cell
 from delip_pyro.inference.loading import CHECKPOINT_KIND
-from delip_pyro.inference.training import Trainer
 from delip_pyro.io import run_metadata
 
 
@@ -59,8 +58,7 @@ def main(argv=None) -> int:
     ours = cell.workdir(args.work) / "model.pt"
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    Trainer(training_data(cell, config), ours, cell.seed, config=_delip_train_config(config, "rewards-only"), pretrained=pretrained,
-            progress=False, force=True, init_config=_delip_init(config)).run()
+    delip_trainer(training_data(cell, config), ours, cell.seed, config, "rewards-only", pretrained).run()
     seconds = time.perf_counter() - t0
     a, b = (dict(tensors(load_checkpoint(x, CHECKPOINT_KIND))) for x in (ours, theirs))
     same = sorted(k for k in a if k in b and a[k].shape == b[k].shape and torch.equal(a[k], b[k]))

@@ -116,6 +116,21 @@ def test_presets_and_bad_settings():
     from delip_pyro.inference.training import TrainConfig
 
     assert _delip_train_config(preset("paper"), "rewards-only").reward_redraw_after == TrainConfig().reward_redraw_after == 400
+    # DELIP's model, guide and start settings, checked before any cell runs
+    from delip_pyro.experiments.methods import delip_configs
+
+    model, guide, start = delip_configs(ExperimentConfig(delip_guide='{"rnn_hidden": 32, "emission": "model"}', delip_start='{"variances": "fit"}'))
+    assert (guide.rnn_hidden, guide.emission, start.variances, start.method, model.reward_min_log_var) == (32, "model", "fit", "grid-em", None)
+    with pytest.raises(ValueError, match=r"delip_guide: \['rnn'\] are not GuideConfig settings it may set"):
+        ExperimentConfig(delip_guide='{"rnn": 32}')
+    with pytest.raises(ValueError, match="delip_model must be a JSON object of ModelConfig settings, got '\\[1\\]'"):
+        ExperimentConfig(delip_model="[1]")
+    with pytest.raises(ValueError, match="delip_model must be a JSON object of ModelConfig settings, got '{latent_dim: 1}'"):
+        ExperimentConfig(delip_model="{latent_dim: 1}")
+    with pytest.raises(ValueError, match=r"delip_start: \['method'\] are not InitConfig settings"):  # that is delip_init
+        ExperimentConfig(delip_start='{"method": "random"}')
+    with pytest.raises(ValueError, match="delip_model: reward_min_log_var must be None or in"):
+        ExperimentConfig(delip_model='{"reward_min_log_var": 99.0}')
     with pytest.raises(ValueError, match="unknown methods"):
         ExperimentConfig(methods=("delip", "ppo"))
     with pytest.raises(ValueError, match="unknown variants"):
@@ -127,12 +142,19 @@ def test_presets_and_bad_settings():
 def test_the_moved_goal_reuses_the_pretraining_and_is_scored_on_its_own_goal(tmp_path):
     out = tmp_path / "sweep"
     args = ["--preset", "tiny", "--out", str(out), "--no-progress", "--exp-eval-episodes", "2",
-            "--exp-variants", "rewards-only", "changed-reward", "--exp-methods", "delip", "oracle", "--exp-train-episodes", "10"]
+            "--exp-variants", "rewards-only", "changed-reward", "--exp-methods", "delip", "oracle", "--exp-train-episodes", "10",
+            "--exp-delip-guide", '{"rnn_hidden": 12}', "--exp-delip-model", '{"reward_min_log_var": -6.0}']
     assert main(args) == 0
     records = {r["cell_id"]: r for r in read_results(out / "results.jsonl")}
     assert all(r["status"] == "ok" for r in records.values()), [r.get("error") for r in records.values()]
-    # one reward-free pretraining serves both variants
+    # one reward-free pretraining serves both variants, trained with the sweep's model and guide settings
     assert sorted(p.name for p in (out / "shared").iterdir()) == ["delip-pretrain-s0"]
+    from delip_pyro.checkpoint import load_checkpoint
+    from delip_pyro.inference.loading import CHECKPOINT_KIND
+
+    for ckpt in (out / "shared" / "delip-pretrain-s0" / "model.pt", out / "cells" / "rewards-only_delip_n10_s0" / "model.pt"):
+        saved = load_checkpoint(ckpt, CHECKPOINT_KIND)
+        assert saved["guide_config"]["rnn_hidden"] == 12 and saved["model_config"]["reward_min_log_var"] == -6.0
     goals = {cid: r["config"]["env"]["goal_door"] for cid, r in records.items()}
     assert goals["changed-reward/delip/n10/s0"] == goals["changed-reward/oracle/ref/s0"] == ExperimentConfig().changed_goal_door == 1
     assert goals["rewards-only/delip/n10/s0"] == 2

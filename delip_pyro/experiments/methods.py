@@ -13,6 +13,8 @@ both standard variants, so comparisons are paired); evaluation episodes from ``s
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,6 +52,12 @@ class ExperimentConfig:
     delip_time_budget_s: float = 900.0  # per training run (a cell, or a seed's pretraining)
     delip_pretrain_time_budget_s: float = 900.0
     delip_init: str = "grid-em"  # the model's start (InitConfig.method): "grid-em" or "random"
+    # DELIP's model, guide and start beyond delip train's defaults: a JSON object of ModelConfig,
+    # GuideConfig or InitConfig settings, as `delip train`'s options give them (e.g. delip_guide
+    # '{"rnn_hidden": 32}'); None: the defaults. Rewards-Only cells keep their pretraining's model and guide
+    delip_model: str | None = None
+    delip_guide: str | None = None
+    delip_start: str | None = None
     # Rewards-Only and the moved goal: the states the reward is learned at (TrainConfig.reward_states)
     delip_reward_states: str = "posterior"
     # the reward fit's SVI steps at the reward-free paths before its first redraw (TrainConfig.reward_redraw_after,
@@ -78,6 +86,7 @@ class ExperimentConfig:
             raise ValueError(f"delip_reward_states must be 'posterior' or 'guide', got {self.delip_reward_states!r}")
         if self.delip_init not in ("grid-em", "random"):
             raise ValueError(f"delip_init must be 'grid-em' or 'random', got {self.delip_init!r}")
+        delip_configs(self)  # refuses bad model, guide or start settings before any cell runs
         for name in ("eval_episodes", "pretrain_episodes", "simulations", "rollout_depth", "particles", "workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -204,11 +213,8 @@ def _reward_free(seed: int, config: ExperimentConfig):
 
 
 def pretrain_delip(config: ExperimentConfig, path: Path, seed: int) -> None:
-    from ..inference.training import Trainer
-
     path.mkdir(parents=True, exist_ok=True)
-    tc = _delip_train_config(config, "pretrain")
-    Trainer(_reward_free(seed, config), path / "model.pt", seed, config=tc, progress=False, force=True, init_config=_delip_init(config)).run()
+    delip_trainer(_reward_free(seed, config), path / "model.pt", seed, config, "pretrain").run()
 
 
 def _delip_train_config(config: ExperimentConfig, mode: str):
@@ -223,11 +229,44 @@ def _delip_train_config(config: ExperimentConfig, mode: str):
                        time_budget_s=config.delip_pretrain_time_budget_s if pre else config.delip_time_budget_s)
 
 
-def _delip_init(config: ExperimentConfig):
-    """The start of a DELIP training run (Rewards-Only always starts from its pretraining)."""
-    from ..inference.init.start import InitConfig
+def _settings(name: str, text: str | None, cls: type, **fixed):
+    """``cls`` with the settings of the JSON object ``text`` (the field ``name``) over ``fixed``."""
+    if text is None:
+        return cls(**fixed)
+    try:
+        given = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{name} must be a JSON object of {cls.__name__} settings, got {text!r} ({e})") from None
+    if not isinstance(given, dict):
+        raise ValueError(f"{name} must be a JSON object of {cls.__name__} settings, got {text!r}")
+    known = {f.name for f in dataclasses.fields(cls)} - set(fixed)
+    unknown = sorted(set(given) - known)
+    if unknown:
+        raise ValueError(f"{name}: {unknown} are not {cls.__name__} settings it may set; known: {sorted(known)}")
+    try:
+        return cls(**fixed, **given)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name}: {e}") from None
 
-    return InitConfig(method=config.delip_init)
+
+def delip_configs(config: ExperimentConfig) -> tuple:
+    """``(ModelConfig, GuideConfig, InitConfig)`` of the experiment's DELIP training runs."""
+    from ..inference.guide import GuideConfig
+    from ..inference.init.start import InitConfig
+    from ..inference.model import ModelConfig
+
+    return (_settings("delip_model", config.delip_model, ModelConfig),
+            _settings("delip_guide", config.delip_guide, GuideConfig),
+            _settings("delip_start", config.delip_start, InitConfig, method=config.delip_init))
+
+
+def delip_trainer(data, path: Path, seed: int, config: ExperimentConfig, mode: str, pretrained=None):
+    """The ``Trainer`` of one DELIP run of the experiment, with its model, guide and start settings."""
+    from ..inference.training import Trainer
+
+    model, guide, start = delip_configs(config)
+    return Trainer(data, path, seed, config=_delip_train_config(config, mode), pretrained=pretrained, progress=False, force=True,
+                   model_config=model, guide_config=guide, init_config=start)
 
 
 def pretrain_drqn(config: ExperimentConfig, path: Path, seed: int) -> None:
@@ -243,7 +282,7 @@ def pretrain_drqn(config: ExperimentConfig, path: Path, seed: int) -> None:
 # --- the methods ------------------------------------------------------------------------------
 def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -> dict:
     from ..inference.loading import load_model
-    from ..inference.training import DivergenceError, Trainer
+    from ..inference.training import DivergenceError
     from ..planning.agents import DELIPAgent
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -255,10 +294,9 @@ def run_delip(cell: Cell, config: ExperimentConfig, deps: dict, workdir: Path) -
     else:
         (pre,) = deps.values()
         mode, pretrained = "rewards-only", pre / "model.pt"
-    tc = _delip_train_config(config, mode)
     diverged = None
     try:
-        Trainer(data, ckpt, cell.seed, config=tc, pretrained=pretrained, progress=False, force=True, init_config=_delip_init(config)).run()
+        delip_trainer(data, ckpt, cell.seed, config, mode, pretrained).run()
     except DivergenceError as e:  # the trainer kept its last good checkpoint: the cell plans with it, as a user would
         diverged = str(e)
     train_seconds = time.perf_counter() - t0
