@@ -1,6 +1,6 @@
 """Seconds per SVI step (batch 100, T = 100) and per epoch over 8,000 episodes, Trace vs JitTrace ELBO.
 
-    flock /tmp/delip-bench.lock python scripts/bench_svi.py [--steps 20] [--threads 1] [--combiner smoother residual full] [--move model learned] [--emission auto learned model first] [--elbo trace jit]
+    flock /tmp/delip-bench.lock python scripts/bench_svi.py [--steps 20] [--threads 1] [--combiner smoother residual full] [--move model learned] [--emission auto learned model first] [--rnn-hidden 10 32] [--elbo trace jit]
 
 With no options it times the guide ``delip train`` uses (the smoother with the model's move and
 ``emission="auto"``) under Trace_ELBO.
@@ -13,6 +13,7 @@ minutes optimising the unrolled graph). Measured figures: docs/findings.md#svi-s
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 import warnings
 
@@ -28,10 +29,10 @@ from delip_pyro.inference.model import ModelConfig
 
 
 def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoch: bool, seed: int, move: str = "learned",
-          emission: str = "learned") -> dict:
+          emission: str = "learned", rnn_hidden: int = 10) -> dict:
     torch.manual_seed(seed)
     pyro.clear_param_store()
-    model, guide = build(ModelConfig(latent_dim=latent_dim), GuideConfig(combiner=combiner, move=move, emission=emission))
+    model, guide = build(ModelConfig(latent_dim=latent_dim), GuideConfig(combiner=combiner, move=move, emission=emission, rnn_hidden=rnn_hidden))
     model.set_variance_clamp(True)
     guide.set_variance_clamp(True)
     obs, act, rew = data_tensors(data)
@@ -61,7 +62,7 @@ def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoc
         for _ in range(steps):
             step()
         per_step = (time.perf_counter() - t0) / steps
-        out = {"elbo": elbo_name, "combiner": combiner, "move": move, "emission": guide.config.emission, "latent_dim": latent_dim, "first_step_s": round(first, 3), "s_per_step": round(per_step, 4)}
+        out = {"elbo": elbo_name, "combiner": combiner, "move": move, "emission": guide.config.emission, "rnn_hidden": rnn_hidden, "latent_dim": latent_dim, "first_step_s": round(first, 3), "s_per_step": round(per_step, 4)}
         if epoch:
             t0 = time.perf_counter()
             for _ in range(len(sampler)):
@@ -81,6 +82,7 @@ def main(argv=None) -> int:
     p.add_argument("--move", nargs="+", default=["model"], choices=["learned", "model"], help="the smoother's move (GuideConfig.move)")
     p.add_argument("--emission", nargs="+", default=["auto"], choices=["auto", "learned", "model", "first"],
                    help="the smoother's emission (GuideConfig.emission; 'model' and 'first' need --move model)")
+    p.add_argument("--rnn-hidden", nargs="+", type=int, default=[10], help="the guide's BiLSTM units (GuideConfig.rnn_hidden)")
     p.add_argument("--elbo", nargs="+", default=["trace"], choices=["trace", "jit"], help="'jit' cannot trace the model's move")
     p.add_argument("--no-epoch", action="store_true", help="skip the full-epoch measurement")
     p.add_argument("--seed", type=int, default=0)
@@ -97,17 +99,18 @@ def main(argv=None) -> int:
     for e in set(args.emission) - {"learned", "auto"}:
         if not any(e == used for _, _, used in runs):
             p.error(f"--emission {e} needs --combiner smoother and --move model")
+    if min(args.rnn_hidden) < 1:
+        p.error(f"--rnn-hidden must be >= 1, got {min(args.rnn_hidden)}")
     if "jit" in args.elbo and any(m == "model" for c, m, _ in runs if c == "smoother"):
         p.error("--elbo jit cannot trace the model's move (--move model); pass --elbo trace with it")
-    for combiner, move, emission in runs:
-        for elbo in args.elbo:
-            r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed, move, emission)
-            rows.append(r)
-            print(
-                f"{combiner:9s} {move:7s} {r['emission']:7s} {elbo:6s} {r['s_per_step']:.4f} s/step (first step {r['first_step_s']:.2f} s)"
-                + (f", {r['s_per_epoch_8000']:.1f} s/epoch ({r['steps_per_epoch']} steps)" if "s_per_epoch_8000" in r else ""),
-                flush=True,
-            )
+    for (combiner, move, emission), hidden, elbo in itertools.product(runs, args.rnn_hidden, args.elbo):
+        r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed, move, emission, hidden)
+        rows.append(r)
+        print(
+            f"{combiner:9s} {move:7s} {r['emission']:7s} {hidden:3d} units {elbo:6s} {r['s_per_step']:.4f} s/step (first step {r['first_step_s']:.2f} s)"
+            + (f", {r['s_per_epoch_8000']:.1f} s/epoch ({r['steps_per_epoch']} steps)" if "s_per_epoch_8000" in r else ""),
+            flush=True,
+        )
     if args.json:
         from delip_pyro.io import atomic_write_json, run_metadata
 
