@@ -56,7 +56,9 @@ class ModelConfig:
     # None: min_log_var. The task's rewards are deterministic, so a free variance falls to min_log_var
     # (sd 0.011), where a reward map a few hundredths off decides which half of the world an episode
     # is in. Bounded at sd 0.1 the guide's gap met 0.5 on 7 seeds of 7 but joint SVI lost doors on 3
-    # of them (1 without), so it is off by default (docs/findings.md#the-rewards-variance)
+    # of them (1 without), so it is off by default (docs/findings.md#the-rewards-variance). At sd 0.05
+    # (-6.0) with the start's own variances and the emission guide, the gap met 0.5 on most seeds
+    # (docs/findings.md#the-rewards-bound-on-the-starts-own-variances)
     reward_min_log_var: float | None = None
     init_prior_std: float = 5.0
     # the observation and reward nets read s / net_input_scale: a ReLU net's first-layer kinks start

@@ -66,7 +66,8 @@ class InitConfig:
     # cell (GridFit.o_var, r_var, within the model's bounds), and the guide's start then fits that
     # model's posterior. Measured (docs/findings.md#the-starts-own-variances): "fit" gave seed 8 a start
     # with every door and 5.7 nats per step, but a guide 47-68 nats per step below such starts, and
-    # joint SVI fell to 2.3-2.9; on small data it overfits
+    # joint SVI fell to 2.3-2.9; on small data it overfits unless the reward's sd is bounded
+    # (ModelConfig.reward_min_log_var; docs/findings.md#the-rewards-bound-on-the-starts-own-variances)
     variances: Literal["clamp", "fit"] = "clamp"
 
     def __post_init__(self) -> None:
