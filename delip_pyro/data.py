@@ -316,6 +316,15 @@ class BalancedBatchSampler:
         for _ in range(len(self)):
             yield self.sample()
 
+    def stratified_weights(self, idx: np.ndarray) -> np.ndarray:
+        """Per-episode weights ``[B]`` of the batch ``idx``: each episode's bin's share of the data over
+        its share of the batch. They average 1, and the weighted batch sum is an unbiased estimate of
+        the whole data's (stratified sampling), where the unweighted one overweights the rare bins."""
+        bins = self.bin_of[np.asarray(idx)]
+        in_batch = np.bincount(bins, minlength=self.n_bins)[bins]
+        in_data = np.bincount(self.bin_of, minlength=self.n_bins)[bins]
+        return (in_data / self.n_episodes) / (in_batch / bins.size)
+
     def state_dict(self) -> dict:
         return {"rng": self.rng.bit_generator.state}
 

@@ -214,6 +214,21 @@ def test_balanced_sampler_draws_without_replacement_when_it_can():
     assert np.unique(batch).size == 100
 
 
+def test_stratified_weights_make_the_balanced_batch_an_unbiased_estimate_of_the_data():
+    rng = np.random.default_rng(0)
+    returns = np.concatenate([rng.normal(0, 0.5, 950), np.full(20, -20.0), np.full(15, 20.0), np.full(10, -10.0), np.full(5, 10.0)])
+    s = BalancedBatchSampler(returns, batch_size=100, n_bins=5, seed=1)
+    value = np.abs(returns)  # any per-episode quantity: the balanced batch overweights the tails' large ones
+    batches = [s.sample() for _ in range(400)]
+    weighted = [np.mean(s.stratified_weights(b) * value[b]) for b in batches]
+    plain = [np.mean(value[b]) for b in batches]
+    assert np.mean(weighted) == pytest.approx(value.mean(), rel=0.02)
+    assert np.mean(plain) > 5 * value.mean()
+    w = s.stratified_weights(batches[0])
+    assert w.mean() == pytest.approx(1.0) and w[s.bin_of[batches[0]] == 2].max() == pytest.approx(950 / 1000 / 0.2)
+    np.testing.assert_allclose(BalancedBatchSampler(returns, 100, n_bins=1).stratified_weights(batches[0]), 1.0)
+
+
 def test_balanced_sampler_state_round_trip():
     returns = np.random.default_rng(0).normal(size=300)
     s = BalancedBatchSampler(returns, batch_size=30, seed=4)

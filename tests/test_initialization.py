@@ -217,6 +217,7 @@ def test_a_two_dimensional_latent_starts_trains_is_diagnosed_and_plans(data, tmp
     assert tr.init_report["guide_start"] == "exact" and tr.init_report["exact_heldout_per_step"] is None
     summary = tr.run()
     assert summary["steps"] > 0 and np.isfinite(summary["heldout_elbo_per_step"])
+    assert tr.history[-1]["exact_heldout_per_step"] is None  # no grid in 2-D
     held = collect_random(30, seed=5, n_steps=60)
     res = evaluate_model(tr.model, tr.guide, held, DiagnosticConfig(states="guide", k_steps=(1,)), seed=0)
     assert 0.0 <= res["alignment"]["guide_r2_position_on_latent"] <= 1.0 and res["heldout_log_likelihood_per_step"] is None

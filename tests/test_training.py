@@ -277,6 +277,7 @@ def test_a_falling_elbo_with_a_falling_likelihood_stops_and_keeps_the_last_good_
     tr.run()
     saved = tr.saved_exact
     assert saved is not None and (tmp_path / "m.pt").exists()
+    assert tr.history[-1]["exact_heldout_per_step"] == pytest.approx(saved)  # the epoch's log row carries it
     before = (tmp_path / "m.pt").read_bytes()
     tr.history += [dict(tr.history[-1], heldout_elbo_per_step=-100.0 - k) for k in range(2)]
     tr.falling_epochs, tr.saved_exact = 2, saved + 100.0  # as if the model had been far better at the checkpoint
@@ -295,6 +296,36 @@ def test_a_falling_elbo_with_a_falling_likelihood_stops_and_keeps_the_last_good_
         tr._check_divergence()
     with pytest.raises(ValueError, match="divergence_epochs"):
         TrainConfig(divergence_epochs=-1)
+
+
+def test_stratified_batch_weights_scale_every_model_and_guide_site_per_episode(data, tmp_path):
+    from pyro import poutine
+
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=1, batch_weights="stratified")
+    idx = tr.sampler.sample()
+    index = torch.as_tensor(idx)
+    args = (tr.obs[index], tr.act[index], index, torch.tensor(1.0), torch.tensor(1.0), tr.rew[index])
+    n = tr.act.shape[0]
+    w = torch.as_tensor(tr.sampler.stratified_weights(idx), dtype=torch.float32)
+    assert not torch.allclose(w, torch.ones_like(w))  # the fixture's returns fall in several bins
+    tr._batch_weights = w
+    q = poutine.trace(tr._guide_fn).get_trace(*args, n_total=n)
+    p = poutine.trace(poutine.replay(tr._model_fn, trace=q)).get_trace(*args, n_total=n)
+    weighted = (p.log_prob_sum() - q.log_prob_sum()).detach()
+    tr._batch_weights = None  # the same draws, unweighted, summed per episode
+    q0 = poutine.trace(poutine.replay(tr._guide_fn, trace=q)).get_trace(*args, n_total=n)
+    p0 = poutine.trace(poutine.replay(tr._model_fn, trace=q)).get_trace(*args, n_total=n)
+    per_episode = sum(site["fn"].log_prob(site["value"]) for site in p0.nodes.values() if site["type"] == "sample")
+    per_episode = (per_episode - sum(site["fn"].log_prob(site["value"]) for site in q0.nodes.values() if site["type"] == "sample")).detach()
+    assert per_episode.shape == (len(idx),)
+    assert float(weighted) == pytest.approx(float((n / len(idx)) * (w * per_episode).sum()), rel=1e-4)
+    assert float(weighted) != pytest.approx(float((n / len(idx)) * per_episode.sum()), rel=1e-3)
+    tr.run()  # trains, and the weights do not leak into the held-out scores
+    assert tr._batch_weights is None and math.isfinite(tr.history[-1]["heldout_elbo_per_step"])
+    with pytest.raises(ValueError, match="batch_weights"):
+        TrainConfig(batch_weights="inverse")
+    with pytest.raises(ValueError, match="stratified.*compiled"):
+        TrainConfig(batch_weights="stratified", elbo="jit")
 
 
 def test_the_iwae_objective_is_per_trajectory_and_trains(data, tmp_path):

@@ -19,6 +19,7 @@ from typing import Literal
 import numpy as np
 import pyro
 import torch
+from pyro import poutine
 from pyro.optim import Adam, ClippedAdam
 
 from ..checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
@@ -63,6 +64,10 @@ class TrainConfig:
     time_budget_s: float = 0.0  # wall-clock budget in seconds (a safety net: it makes results load-dependent); 0: none
     batch_size: int = 100
     n_bins: int = 5  # balanced mini-batches over return bins (the paper's sampler)
+    # "none": the balanced batches as drawn (the paper's), so the rare bins' few episodes weigh as much
+    # as the common bins' many; "stratified": each episode weighted by its bin's share of the data over
+    # its share of the batch, so every step's ELBO is an unbiased estimate of the whole data's
+    batch_weights: Literal["none", "stratified"] = "none"
     # Adam's step size. None: by the start, as resolve_schedule says: 3e-4 after a grid-em start (at 3e-3
     # joint SVI bent the start's geometry within 72 steps on 3 seeds of 5, docs/findings.md#seeds-2-4-the-doors-go-in-the-first-epoch),
     # 3e-3 after a random one and for Rewards-Only
@@ -159,6 +164,10 @@ class TrainConfig:
             raise ValueError(f"guide_objective must be 'sleep', 'elbo' or 'both', got {self.guide_objective!r}")
         if self.guide_objective != "elbo" and self.elbo != "trace":
             raise ValueError("guide_objective 'sleep' or 'both' needs elbo 'trace' (only Trace_ELBO hosts the sleep term)")
+        if self.batch_weights not in ("none", "stratified"):
+            raise ValueError(f"batch_weights must be 'none' or 'stratified', got {self.batch_weights!r}")
+        if self.batch_weights == "stratified" and self.elbo == "jit":
+            raise ValueError("batch_weights 'stratified' needs elbo 'trace' or 'iwae' (a compiled loss would keep the first batch's weights)")
         if self.model_states not in ("guide", "exact"):
             raise ValueError(f"model_states must be 'guide' or 'exact', got {self.model_states!r}")
         if self.model_states == "exact" and (self.guide_objective != "elbo" or self.elbo != "trace"):
@@ -311,6 +320,7 @@ class Trainer:
         grid_config: GridEMConfig | None = None,
     ):
         self.config = config = config or TrainConfig()
+        self._batch_weights = None  # the SVI step's per-episode weights [B] (batch_weights "stratified")
         self.out = Path(out)
         self.seed = seed
         self.progress = progress
@@ -531,16 +541,22 @@ class Trainer:
     def _model_fn(self, obs, act, index, annealing, temper, rew=None, *, n_total):
         """The model's Pyro program on a batch, annealed and tempered; Rewards-Only at the posterior:
         its reward site alone at one of each episode's paths (the M-step; inference/reward_states.py)."""
-        if self.path_guide is not None:
-            return self.model.reward_model(self.path_guide.states(index), act, rew, index=index, n_total=n_total, likelihood_scale=temper)
-        return self.model.model(obs, act, rew, index=index, n_total=n_total, annealing=annealing, likelihood_scale=temper)
+        with self._weighted():
+            if self.path_guide is not None:
+                return self.model.reward_model(self.path_guide.states(index), act, rew, index=index, n_total=n_total, likelihood_scale=temper)
+            return self.model.model(obs, act, rew, index=index, n_total=n_total, annealing=annealing, likelihood_scale=temper)
 
     def _guide_fn(self, obs, act, index, annealing, temper, rew=None, *, n_total):
         """The guide's Pyro program on a batch (registered unless only the reward net learns); none
         for Rewards-Only at the posterior, whose states are the posterior's paths."""
         if self.path_guide is not None:
             return None
-        return self.guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing, register=self.config.mode != "rewards-only")
+        with self._weighted():
+            return self.guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing, register=self.config.mode != "rewards-only")
+
+    def _weighted(self):
+        """The batch's per-episode weights (``batch_weights`` "stratified") on every site; else nothing."""
+        return contextlib.nullcontext() if self._batch_weights is None else poutine.scale(scale=self._batch_weights)
 
     @torch.no_grad()
     def _exact_paths(self, obs, act, rew) -> torch.Tensor:
@@ -555,7 +571,11 @@ class Trainer:
         """The amortised guide's loss on exact paths, ``-log q`` summed and scaled like the ELBO's plate."""
         pyro.module("delip_guide", self.guide)  # its parameters join the SVI step's
         r = rew if self.guide.config.reward_input else None
-        return -(n_total / act.shape[0]) * self.guide.log_prob(paths, obs, act, r).sum()
+        return -(n_total / act.shape[0]) * (self._weight_of(self.guide.log_prob(paths, obs, act, r))).sum()
+
+    def _weight_of(self, per_trajectory: torch.Tensor) -> torch.Tensor:
+        """``per_trajectory [B]`` times the batch's weights, if any."""
+        return per_trajectory if self._batch_weights is None else per_trajectory * self._batch_weights
 
     def _guide_fn_no_grad(self, *args, **kwargs):
         """The guide without gradients: the sleep objective trains it, the ELBO only needs its states."""
@@ -565,7 +585,7 @@ class Trainer:
     def sleep_loss(self, act: torch.Tensor, n_total: int) -> torch.Tensor:
         """The sleep term of a batch with actions ``act [B, T]``, summed and scaled like the ELBO's
         plate (``n_total / B``)."""
-        return (n_total / act.shape[0]) * sleep_term(self.model, self.guide, act, self.use_rewards).sum()
+        return (n_total / act.shape[0]) * self._weight_of(sleep_term(self.model, self.guide, act, self.use_rewards)).sum()
 
     def _step_context(self):
         """The context of one SVI step: a JIT loss runs without torch's graph optimiser."""
@@ -747,7 +767,7 @@ class Trainer:
         # Rewards-Only holds the environment model: a falling held-out score is the reward's fit, not drift
         if not n or self.falling_epochs < n or self.config.mode == "rewards-only":
             return
-        exact = self._exact_heldout()
+        exact = self.history[-1].get("exact_heldout_per_step")
         if exact is not None and (self.saved_exact is None or exact >= self.saved_exact - self.config.divergence_tolerance):
             return  # no checkpoint to compare with (none saved yet), or the likelihood held
         change = "" if exact is None else f" while the model's exact held-out log-likelihood fell from {self.saved_exact:.3f} to {exact:.3f} nats per step"
@@ -773,6 +793,7 @@ class Trainer:
         n_total, T = self.act.shape
         train_elbo = -float(np.mean(losses)) / (n_total * T)
         held = self._heldout_elbo()
+        exact = self._exact_heldout()
         self.elapsed_s = time.perf_counter() - t_start
         if not math.isfinite(held):
             raise NonFiniteLossError(f"the held-out ELBO became {held} at epoch {self.epoch}; the last good checkpoint {self.out} was kept")
@@ -787,6 +808,9 @@ class Trainer:
             "step": self.step,
             "train_elbo_per_step": train_elbo,
             "heldout_elbo_per_step": held,
+            # the model's exact log-likelihood on the same episodes (1-D latents; None otherwise): the
+            # ELBO can rise while the model gets worse (docs/findings.md#why-is-the-model-held)
+            "exact_heldout_per_step": exact,
             "clamped": self.epoch - 1 < self.schedule.clamp_until,
             "transition_clamped": self.epoch - 1 < self.schedule.transition_clamp_until,
             "model_trained": self.epoch - 1 >= self.schedule.model_held_until,
@@ -806,6 +830,8 @@ class Trainer:
     def _svi_step(self, idx: np.ndarray, ann: torch.Tensor, temper: torch.Tensor) -> float:
         """One SVI step on the episodes ``idx [B]``; its loss (a non-finite one stops the run)."""
         index = torch.as_tensor(idx, device=self.device)
+        if self.config.batch_weights == "stratified":
+            self._batch_weights = torch.as_tensor(self.sampler.stratified_weights(idx), dtype=self.obs.dtype, device=self.device)
         args = (self.obs[index], self.act[index], index, ann, temper)
         if self.rew is not None:
             args += (self.rew[index],)
@@ -816,6 +842,8 @@ class Trainer:
             if self._params_finite():
                 raise
             loss = math.nan  # non-finite parameters broke a draw (a guide on the model's move samples through them)
+        finally:
+            self._batch_weights = None  # the held-out scores weigh every episode alike
         self.step += 1
         if not math.isfinite(loss):
             raise NonFiniteLossError(
@@ -861,7 +889,8 @@ class Trainer:
             left = math.ceil(max(0.0, self.config.time_budget_s - self.elapsed_s) / per_epoch)
             bar.total = min(self._bar_epochs, self.epoch + left)
         bar.update(1)
-        bar.set_postfix(train=f"{row['train_elbo_per_step']:.3f}", heldout=f"{row['heldout_elbo_per_step']:.3f}",
+        exact = {} if row.get("exact_heldout_per_step") is None else {"exact": f"{row['exact_heldout_per_step']:.3f}"}
+        bar.set_postfix(train=f"{row['train_elbo_per_step']:.3f}", heldout=f"{row['heldout_elbo_per_step']:.3f}", **exact,
                         s_step=f"{row['seconds_per_step']:.3f}")
 
     def _summary(self) -> dict:
