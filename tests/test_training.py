@@ -356,6 +356,24 @@ def test_the_iwae_objective_is_per_trajectory_and_trains(data, tmp_path):
     assert iwae > elbo + 10 * math.log(64) / act.numel() and abs(iwae - per_step) < 0.1 * (iwae - elbo), (elbo, iwae, per_step)
 
 
+def test_exact_states_epochs_come_first_then_the_elbo_and_resume_in_their_phase(data, tmp_path):
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=1, exact_states_epochs=1, clamp_epochs=0)
+    assert tr._svi_exact and "exact posterior paths: epochs 1-1" in tr.schedule.describe()
+    tr.run()  # epoch 1 at exact paths: the model follows log p(o, r, s | a) there, with no guide draw
+    assert tr._svi_exact and tr.history[-1]["train_elbo_per_step"] != tr.history[-1]["heldout_elbo_per_step"]
+    resumed = _trainer(data, tmp_path / "m.pt", max_epochs=2, exact_states_epochs=1, clamp_epochs=0, resume=True)
+    assert not resumed._svi_exact  # the checkpoint's epoch 1 is past the phase
+    resumed.run()
+    assert resumed.epoch == 2 and not resumed._svi_exact
+    fresh = _trainer(data, tmp_path / "f.pt", max_epochs=2, exact_states_epochs=1, clamp_epochs=0)
+    fresh.run()
+    assert not fresh._svi_exact and [h["heldout_elbo_per_step"] for h in fresh.history] == pytest.approx([h["heldout_elbo_per_step"] for h in resumed.history])
+    with pytest.raises(ValueError, match="exact_states_epochs must be >= 0"):
+        TrainConfig(exact_states_epochs=-1)
+    with pytest.raises(TrainingError, match="exact-states-epochs need a 1-D latent"):
+        Trainer(data, tmp_path / "d2.pt", seed=0, model_config=ModelConfig(latent_dim=2), config=TrainConfig(exact_states_epochs=2), progress=False)
+
+
 def test_exact_model_states_follow_the_exact_likelihoods_gradient(data, tmp_path):
     # Fisher's identity: the mean gradient of log p(o, r, s | a) at exact posterior paths is the
     # gradient of the exact log-likelihood, which --model-states exact makes the model's SVI gradient
@@ -384,7 +402,7 @@ def test_exact_model_states_follow_the_exact_likelihoods_gradient(data, tmp_path
         TrainConfig(model_states="smc")
     with pytest.raises(ValueError, match="model_states 'exact' needs"):
         TrainConfig(model_states="exact", guide_objective="sleep")
-    with pytest.raises(TrainingError, match="needs a 1-D latent"):  # before the start's work
+    with pytest.raises(TrainingError, match="exact.*need a 1-D latent"):  # before the start's work
         Trainer(data, tmp_path / "d2.pt", seed=0, model_config=ModelConfig(latent_dim=2), config=TrainConfig(model_states="exact"), progress=False)
     with pytest.raises(TrainingError, match="guide-emission first puts the model's emission on knots of a 1-D latent"):
         Trainer(data, tmp_path / "d2.pt", seed=0, model_config=ModelConfig(latent_dim=2), guide_config=GuideConfig(emission="first"), progress=False)

@@ -136,6 +136,9 @@ class TrainConfig:
     # at every step, so the model follows its exact likelihood's gradient, and the amortised guide
     # learns log q of the same paths (docs/findings.md#seeds-2-4-the-doors-go-in-the-first-epoch)
     model_states: Literal["guide", "exact"] = "guide"
+    # epochs at the start taken as model_states "exact" (1-D latents), before model_states' own: the
+    # model follows its exact likelihood while the guide learns the exact paths, then the ELBO takes over
+    exact_states_epochs: int = 0
     # Rewards-Only: where the reward net learns. "posterior": at paths drawn once per episode from the
     # pretrained model's own reward-free posterior (exact on a grid for a 1-D latent, the particle
     # smoother otherwise), reward_paths of them; "guide": at the pretrained guide's states
@@ -184,7 +187,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0 or None (by the start), got {getattr(self, name)}")
         if self.max_steps is not None and self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0 or None (by the mode), got {self.max_steps}")
-        for name in ("reward_redraw_steps", "reward_redraw_after", "divergence_epochs", "divergence_tolerance", "freeze_transition_epochs", "hold_maps_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+        for name in ("reward_redraw_steps", "reward_redraw_after", "divergence_epochs", "divergence_tolerance", "freeze_transition_epochs", "hold_maps_epochs", "exact_states_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.temper_start <= 1:
@@ -230,6 +233,7 @@ class Schedule:
     lr: float
     guide_lr: float | None = None  # None: lr
     maps_held_until: int = 0  # the observation and reward means (TrainConfig.hold_maps_epochs)
+    exact_states_until: int = 0  # the model's gradient at exact posterior paths (TrainConfig.exact_states_epochs)
 
     def describe(self) -> str:
         """One line for the training log: which parts train, and which variances are clamped, when."""
@@ -237,6 +241,7 @@ class Schedule:
             return "none" if n <= 0 else f"epochs 1-{n}"
 
         maps = "" if self.maps_held_until <= 0 else f"observation and reward means held: {span(self.maps_held_until)}; "
+        maps += "" if self.exact_states_until <= 0 else f"the model's gradient at exact posterior paths: {span(self.exact_states_until)}; "
         return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; {maps}"
                 f"variances clamped: {span(self.clamp_until)}; transition's variance clamped: {span(self.transition_clamp_until)}; "
                 f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch; lr {self.lr:g}"
@@ -264,6 +269,7 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
         lr=pick(config.lr, 3e-4, 3e-3),
         guide_lr=config.guide_lr,
         maps_held_until=config.hold_maps_epochs,
+        exact_states_until=config.exact_states_epochs,
     )
 
 
@@ -395,8 +401,8 @@ class Trainer:
             _check_pretrained(pre, pretrained, data)
         if self.config.elbo == "jit" and guide_config.uses_model_move:
             raise TrainingError("--elbo jit cannot trace a guide whose move is the model's (--guide-move model); use --elbo trace")
-        if self.config.model_states == "exact" and model_config.latent_dim != 1:
-            raise TrainingError("--model-states exact needs a 1-D latent (an exact grid posterior)")
+        if (self.config.model_states == "exact" or self.config.exact_states_epochs) and model_config.latent_dim != 1:
+            raise TrainingError("--model-states exact and --exact-states-epochs need a 1-D latent (an exact grid posterior)")
         try:
             guide_config = guide_config.resolved(model_config.latent_dim)
         except ValueError as e:
@@ -528,7 +534,8 @@ class Trainer:
     def _make_svi(self):
         """SVI on the ELBO, or (``guide_objective`` sleep or both) the wake-sleep objective."""
         c = self.config
-        if c.model_states == "exact" and c.mode != "rewards-only":
+        self._svi_exact = self._exact_phase()
+        if self._svi_exact:
             return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, self._guide_path_loss)
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
@@ -536,6 +543,12 @@ class Trainer:
             # sleep_loss is looked up at each step, so a replaced one takes effect
             return wake_sleep_svi(self._model_fn, guide_fn, self.optim, lambda act, n: self.sleep_loss(act, n), weight)
         return elbo_svi(self._model_fn, self._guide_fn, self.optim, jit=c.elbo == "jit", iwae_particles=c.iwae_particles if c.elbo == "iwae" else 0)
+
+    def _exact_phase(self) -> bool:
+        """Whether this epoch's model gradient is taken at exact posterior paths (``model_states`` "exact",
+        or within ``exact_states_epochs``)."""
+        c = self.config
+        return c.mode != "rewards-only" and (c.model_states == "exact" or self.epoch < c.exact_states_epochs)
 
     # (tensors positional, constants as keywords: what JitTrace_ELBO can trace)
     def _model_fn(self, obs, act, index, annealing, temper, rew=None, *, n_total):
@@ -779,6 +792,8 @@ class Trainer:
     def _train_epoch(self, t_start: float) -> dict:
         """One pass over the sampler's batches, then the held-out ELBO: the epoch's log row."""
         c = self.config
+        if self._exact_phase() != self._svi_exact:  # the exact-states epochs are over: the configured objective
+            self.svi = self._make_svi()
         self._set_clamp(self.epoch)
         self._set_frozen(self.epoch)
         ann = torch.tensor(self._annealing(self.epoch), device=self.device)
