@@ -66,7 +66,9 @@ class TrainConfig:
     n_bins: int = 5  # balanced mini-batches over return bins (the paper's sampler)
     # "none": the balanced batches as drawn (the paper's), so the rare bins' few episodes weigh as much
     # as the common bins' many; "stratified": each episode weighted by its bin's share of the data over
-    # its share of the batch, so every step's ELBO is an unbiased estimate of the whole data's
+    # its share of the batch, so every step's ELBO is an unbiased estimate of the whole data's. With
+    # the start's own variances it kept every door on 7 seeds of 7; after the default's start it
+    # repaired one seed and bent another (docs/findings.md#the-papers-balanced-batches)
     batch_weights: Literal["none", "stratified"] = "none"
     # Adam's step size. None: by the start, as resolve_schedule says: 3e-4 after a grid-em start (at 3e-3
     # joint SVI bent the start's geometry within 72 steps on 3 seeds of 5, docs/findings.md#seeds-2-4-the-doors-go-in-the-first-epoch),
