@@ -10,7 +10,7 @@ checkpoint: the sum against the measured gap, and the KL by action and by where 
 
     python research/probe_gap.py runs/drift/s3/lr3e-4.pt runs/drift/s3/model_move.pt --seed 3
 
-Measured: docs/findings.md#where-the-gap-lies.
+Measured: docs/findings.md#where-is-the-guides-gap.
 """
 
 from __future__ import annotations
