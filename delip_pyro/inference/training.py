@@ -705,7 +705,7 @@ class Trainer:
         if not self._params_finite():
             raise NonFiniteLossError(f"parameters are not finite at epoch {self.epoch}; {self.out} was not overwritten")
         if self.config.divergence_epochs:
-            self.saved_exact = self._exact_heldout()
+            self.saved_exact = self._exact_now()
         save_checkpoint(self.out, CHECKPOINT_KIND, self.state())
 
     def _restore(self, ck: dict) -> None:
@@ -774,6 +774,13 @@ class Trainer:
             return None
         obs, act, rew = data_tensors(self.eval_data, self.device, with_rewards=self.use_rewards)
         return exact_log_likelihood(self.model, obs, act, rew)
+
+    def _exact_now(self) -> float | None:
+        """The exact held-out log-likelihood of the model as it is: this epoch's logged value, else computed."""
+        last = self.history[-1] if self.history else {}
+        if last.get("step") == self.step and "exact_heldout_per_step" in last:
+            return last["exact_heldout_per_step"]
+        return self._exact_heldout()
 
     def _check_divergence(self) -> None:
         """Stop with the last good checkpoint kept if the held-out ELBO has fallen ``divergence_epochs``
@@ -917,7 +924,7 @@ class Trainer:
             "steps": self.step,
             "stop_reason": self.stop_reason,
             "heldout_elbo_per_step": self.history[-1]["heldout_elbo_per_step"] if self.history else None,
-            "exact_heldout_per_step": self._exact_heldout(),  # on the episodes scored each epoch, as the start's
+            "exact_heldout_per_step": self._exact_now(),  # on the episodes scored each epoch, as the start's
             "elapsed_s": self.elapsed_s,
             "seconds_per_step": self._svi_seconds() / max(1, self.step),
             "checkpoint": str(self.out),
