@@ -242,9 +242,9 @@ class Schedule:
         def span(n):
             return "none" if n <= 0 else f"epochs 1-{n}"
 
-        maps = "" if self.maps_held_until <= 0 else f"observation and reward means held: {span(self.maps_held_until)}; "
-        maps += "" if self.exact_states_until <= 0 else f"the model's gradient at exact posterior paths: {span(self.exact_states_until)}; "
-        return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; {maps}"
+        optional = "" if self.maps_held_until <= 0 else f"observation and reward means held: {span(self.maps_held_until)}; "
+        optional += "" if self.exact_states_until <= 0 else f"the model's gradient at exact posterior paths: {span(self.exact_states_until)}; "
+        return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; {optional}"
                 f"variances clamped: {span(self.clamp_until)}; transition's variance clamped: {span(self.transition_clamp_until)}; "
                 f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch; lr {self.lr:g}"
                 + ("" if self.guide_lr is None else f", the guide's {self.guide_lr:g}"))
@@ -789,7 +789,7 @@ class Trainer:
         # Rewards-Only holds the environment model: a falling held-out score is the reward's fit, not drift
         if not n or self.falling_epochs < n or self.config.mode == "rewards-only":
             return
-        exact = self.history[-1].get("exact_heldout_per_step")
+        exact = self._exact_now()
         if exact is not None and (self.saved_exact is None or exact >= self.saved_exact - self.config.divergence_tolerance):
             return  # no checkpoint to compare with (none saved yet), or the likelihood held
         change = "" if exact is None else f" while the model's exact held-out log-likelihood fell from {self.saved_exact:.3f} to {exact:.3f} nats per step"
