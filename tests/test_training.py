@@ -374,6 +374,40 @@ def test_exact_states_epochs_come_first_then_the_elbo_and_resume_in_their_phase(
         Trainer(data, tmp_path / "d2.pt", seed=0, model_config=ModelConfig(latent_dim=2), config=TrainConfig(exact_states_epochs=2), progress=False)
 
 
+def test_exact_guide_elbo_trains_the_guide_by_its_elbo_and_leaves_the_models_gradient_exact(data, tmp_path):
+    # --exact-guide elbo: the guide's ELBO term reaches the guide's parameters only, so the model's
+    # gradient is the point mass's at the exact paths, as with --exact-guide paths
+    import pyro
+
+    def grads(exact_guide):
+        tr = _trainer(data, tmp_path / f"{exact_guide}.pt", max_epochs=1, model_states="exact", exact_guide=exact_guide, clamp_epochs=0)
+        assert f"the guide learns by {'its ELBO' if exact_guide == 'elbo' else 'log q'}" in tr.schedule.describe()
+        idx = torch.arange(16)
+        args = (tr.obs[idx], tr.act[idx], idx, torch.tensor(1.0), torch.tensor(1.0), tr.rew[idx])
+        for p in list(tr.model.parameters()) + list(tr.guide.parameters()):
+            p.grad = None
+        torch.manual_seed(0)
+        tr.svi.loss_and_grads(tr._model_fn, None, *args, n_total=len(tr.act))
+        model_g = [p.grad.clone() for p in tr.model.parameters() if p.grad is not None]
+        guide_g = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in tr._guide_params()]
+        return tr, args, model_g, guide_g
+
+    pyro.clear_param_store()
+    tr, args, model_e, guide_e = grads("elbo")
+    pyro.clear_param_store()
+    _, _, model_p, guide_p = grads("paths")
+    assert len(model_e) == len(model_p) > 0
+    assert all(torch.allclose(a, b) for a, b in zip(model_e, model_p))
+    assert not all(torch.allclose(a, b) for a, b in zip(guide_e, guide_p))
+    torch.manual_seed(0)
+    paths = tr._exact_paths(*args[:2], args[5])
+    want = torch.autograd.grad(tr._guide_elbo_loss(paths, *args[:5], args[5], len(tr.act)), tr._guide_params(), allow_unused=True)
+    want = [torch.zeros_like(p) if g is None else g for p, g in zip(tr._guide_params(), want)]
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(guide_e, want))
+    with pytest.raises(ValueError, match="exact_guide must be 'paths' or 'elbo'"):
+        TrainConfig(exact_guide="kl")
+
+
 def test_exact_model_states_follow_the_exact_likelihoods_gradient(data, tmp_path):
     # Fisher's identity: the mean gradient of log p(o, r, s | a) at exact posterior paths is the
     # gradient of the exact log-likelihood, which --model-states exact makes the model's SVI gradient

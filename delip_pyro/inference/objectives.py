@@ -59,11 +59,13 @@ def point_mass_guide(states: torch.Tensor, index: torch.Tensor, n_total: int | N
                 pyro.sample(f"s_{t + 1}", dist.Delta(states[:, t]).to_event(1))
 
 
-def exact_posterior_svi(model_fn: Callable, optim, draw_paths: Callable, guide_loss: Callable) -> SVI:
+def exact_posterior_svi(model_fn: Callable, optim, draw_paths: Callable, guide_loss: Callable, guide_params: Callable | None = None) -> SVI:
     """SVI whose ELBO takes, as its guide, a point mass at paths drawn from the model's exact
     posterior (``draw_paths(obs, act, rew) -> [B, T, D]``, no gradient), so that the model's gradient is
     that of its exact log-likelihood (Fisher's identity: stochastic EM through ``Trace_ELBO``); each
-    step also backpropagates ``guide_loss(paths, obs, act, rew, n_total)``, the amortised guide's."""
+    step also backpropagates the amortised guide's loss ``guide_loss(paths, obs, act, index, annealing,
+    temper, rew, n_total)``. With ``guide_params() -> [Tensor]`` that loss reaches those tensors only,
+    so a guide loss that runs the model (the guide's own ELBO) leaves the model's gradient exact."""
     elbo = Trace_ELBO()
 
     def loss_and_grads(model, guide, obs, act, index, annealing, temper, rew=None, *, n_total):
@@ -73,7 +75,9 @@ def exact_posterior_svi(model_fn: Callable, optim, draw_paths: Callable, guide_l
             point_mass_guide(paths, index, n_total, annealing)
 
         loss = elbo.differentiable_loss(model, at_paths, obs, act, index, annealing, temper, rew, n_total=n_total)
-        (loss + guide_loss(paths, obs, act, rew, n_total)).backward()
+        loss.backward()
+        g_loss = guide_loss(paths, obs, act, index, annealing, temper, rew, n_total)
+        g_loss.backward(inputs=None if guide_params is None else guide_params())
         return loss.detach()
 
     return SVI(model_fn, lambda *a, **k: None, optim, loss=elbo.differentiable_loss, loss_and_grads=loss_and_grads)

@@ -20,6 +20,7 @@ import numpy as np
 import pyro
 import torch
 from pyro import poutine
+from pyro.infer import Trace_ELBO
 from pyro.optim import Adam, ClippedAdam
 
 from ..checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
@@ -141,6 +142,10 @@ class TrainConfig:
     # epochs at the start taken as model_states "exact" (1-D latents), before model_states' own: the
     # model follows its exact likelihood while the guide learns the exact paths, then the ELBO takes over
     exact_states_epochs: int = 0
+    # how the amortised guide learns while the model's gradient is at exact paths: "paths", log q of
+    # those paths (the forward KL); "elbo", the guide's ELBO gradient with the model held in that term
+    # (the reverse KL, the paper's guide objective), so the model follows its exact likelihood alone
+    exact_guide: Literal["paths", "elbo"] = "paths"
     # Rewards-Only: where the reward net learns. "posterior": at paths drawn once per episode from the
     # pretrained model's own reward-free posterior (exact on a grid for a 1-D latent, the particle
     # smoother otherwise), reward_paths of them; "guide": at the pretrained guide's states
@@ -177,6 +182,8 @@ class TrainConfig:
             raise ValueError(f"model_states must be 'guide' or 'exact', got {self.model_states!r}")
         if self.model_states == "exact" and (self.guide_objective != "elbo" or self.elbo != "trace"):
             raise ValueError("model_states 'exact' needs elbo 'trace' and guide_objective 'elbo' (the exact paths train the guide)")
+        if self.exact_guide not in ("paths", "elbo"):
+            raise ValueError(f"exact_guide must be 'paths' or 'elbo', got {self.exact_guide!r}")
         if self.reward_states not in ("posterior", "guide"):
             raise ValueError(f"reward_states must be 'posterior' or 'guide', got {self.reward_states!r}")
         if not self.sleep_weight > 0:
@@ -236,6 +243,8 @@ class Schedule:
     guide_lr: float | None = None  # None: lr
     maps_held_until: int = 0  # the observation and reward means (TrainConfig.hold_maps_epochs)
     exact_states_until: int = 0  # the model's gradient at exact posterior paths (TrainConfig.exact_states_epochs)
+    exact_throughout: bool = False  # ... in every epoch (TrainConfig.model_states "exact")
+    exact_guide: str = "paths"  # how the guide learns meanwhile (TrainConfig.exact_guide)
 
     def describe(self) -> str:
         """One line for the training log: which parts train, and which variances are clamped, when."""
@@ -243,7 +252,10 @@ class Schedule:
             return "none" if n <= 0 else f"epochs 1-{n}"
 
         optional = "" if self.maps_held_until <= 0 else f"observation and reward means held: {span(self.maps_held_until)}; "
-        optional += "" if self.exact_states_until <= 0 else f"the model's gradient at exact posterior paths: {span(self.exact_states_until)}; "
+        if self.exact_throughout or self.exact_states_until > 0:
+            by = "log q of those paths" if self.exact_guide == "paths" else "its ELBO, the model held in that term"
+            when = "every epoch" if self.exact_throughout else span(self.exact_states_until)
+            optional += f"the model's gradient at exact posterior paths: {when} (the guide learns by {by}); "
         return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; {optional}"
                 f"variances clamped: {span(self.clamp_until)}; transition's variance clamped: {span(self.transition_clamp_until)}; "
                 f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch; lr {self.lr:g}"
@@ -272,6 +284,8 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
         guide_lr=config.guide_lr,
         maps_held_until=config.hold_maps_epochs,
         exact_states_until=config.exact_states_epochs,
+        exact_throughout=config.model_states == "exact",
+        exact_guide=config.exact_guide,
     )
 
 
@@ -538,6 +552,8 @@ class Trainer:
         c = self.config
         self._svi_exact = self._exact_phase()
         if self._svi_exact:
+            if c.exact_guide == "elbo":
+                return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, self._guide_elbo_loss, self._guide_params)
             return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, self._guide_path_loss)
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
@@ -582,11 +598,20 @@ class Trainer:
         h = float(grid[1] - grid[0])
         return (grid[cells] + h * (torch.rand(cells.shape, dtype=grid.dtype) - 0.5)).to(obs.dtype)[..., None]
 
-    def _guide_path_loss(self, paths, obs, act, rew, n_total: int) -> torch.Tensor:
+    def _guide_path_loss(self, paths, obs, act, index, annealing, temper, rew, n_total: int) -> torch.Tensor:
         """The amortised guide's loss on exact paths, ``-log q`` summed and scaled like the ELBO's plate."""
         pyro.module("delip_guide", self.guide)  # its parameters join the SVI step's
         r = rew if self.guide.config.reward_input else None
         return -(n_total / act.shape[0]) * (self._weight_of(self.guide.log_prob(paths, obs, act, r))).sum()
+
+    def _guide_elbo_loss(self, paths, obs, act, index, annealing, temper, rew, n_total: int) -> torch.Tensor:
+        """The amortised guide's ELBO loss on the batch (Trace_ELBO; ``paths`` unused): the SVI step takes
+        its gradient for the guide's parameters only (``_guide_params``)."""
+        return Trace_ELBO().differentiable_loss(self._model_fn, self._guide_fn, obs, act, index, annealing, temper, rew, n_total=n_total)
+
+    def _guide_params(self) -> list[torch.Tensor]:
+        """The guide's trainable parameters, as its ELBO term's gradient targets."""
+        return [p for p in self.guide.parameters() if p.requires_grad]
 
     def _weight_of(self, per_trajectory: torch.Tensor) -> torch.Tensor:
         """``per_trajectory [B]`` times the batch's weights, if any."""
