@@ -113,6 +113,7 @@ def test_rewards_only_changes_only_the_reward_parameters(data, tmp_path):
     assert changed and all(n.startswith("reward.") or n == "clamp_on" for n in changed), changed
     assert {n for n in changed if n.startswith("reward.")} == {n for n in a["model_state"] if n.startswith("reward.")}
     assert all(torch.equal(a["guide_state"][n], b["guide_state"][n]) for n in a["guide_state"])
+    assert {(h["model_states"], h["guide_learns"]) for h in ro.history} == {("posterior paths", "held")}
 
 
 def test_jit_elbo_trains(data, tmp_path):
@@ -368,6 +369,7 @@ def test_exact_states_epochs_come_first_then_the_elbo_and_resume_in_their_phase(
     fresh = _trainer(data, tmp_path / "f.pt", max_epochs=2, exact_states_epochs=1, clamp_epochs=0)
     fresh.run()
     assert not fresh._svi_exact and [h["heldout_elbo_per_step"] for h in fresh.history] == pytest.approx([h["heldout_elbo_per_step"] for h in resumed.history])
+    assert [(h["model_states"], h["guide_learns"]) for h in fresh.history] == [("exact", "exact paths"), ("guide", "elbo")]
     with pytest.raises(ValueError, match="exact_states_epochs must be >= 0"):
         TrainConfig(exact_states_epochs=-1)
     with pytest.raises(TrainingError, match="exact-states-epochs need a 1-D latent"):

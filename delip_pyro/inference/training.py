@@ -863,6 +863,10 @@ class Trainer:
             "clamped": self.epoch - 1 < self.schedule.clamp_until,
             "transition_clamped": self.epoch - 1 < self.schedule.transition_clamp_until,
             "model_trained": self.epoch - 1 >= self.schedule.model_held_until,
+            # where the model's gradient took its states, and by what the guide learned, this epoch
+            "model_states": "exact" if self._svi_exact else ("posterior paths" if self.path_guide is not None else "guide"),
+            "guide_learns": (("exact paths" if c.exact_guide == "paths" else "elbo") if self._svi_exact
+                             else "held" if c.mode == "rewards-only" else c.guide_objective),
             "annealing": float(ann),
             "likelihood_scale": float(temper),
             "elapsed_s": round(self.elapsed_s, 2),
