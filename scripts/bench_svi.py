@@ -1,6 +1,7 @@
 """Seconds per SVI step (batch 100, T = 100) and per epoch over 8,000 episodes, Trace vs JitTrace ELBO.
 
     flock /tmp/delip-bench.lock python scripts/bench_svi.py [--steps 20] [--threads 1] [--combiner smoother residual full] [--move model learned] [--emission auto learned model first] [--rnn-hidden 10 32] [--elbo trace jit]
+    flock /tmp/delip-bench.lock python scripts/bench_svi.py --trainer-objective elbo exact-paths exact-elbo [--emission model] [--rnn-hidden 32]
 
 With no options it times the guide ``delip train`` uses (the smoother with the model's move and
 ``emission="auto"``) under Trace_ELBO.
@@ -72,6 +73,36 @@ def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoc
     return out
 
 
+TRAINER_OBJECTIVES = {
+    "elbo": {},  # the Trainer's Trace_ELBO step (model and guide by the ELBO)
+    "exact-paths": {"model_states": "exact", "exact_guide": "paths"},
+    "exact-elbo": {"model_states": "exact", "exact_guide": "elbo"},
+}
+
+
+def bench_trainer(objective: str, data, steps: int, seed: int, move: str, emission: str, rnn_hidden: int) -> dict:
+    """Seconds per SVI step of the Trainer's own objective (``TRAINER_OBJECTIVES``), from a random
+    start (the step's cost does not depend on the start, and the grid-EM start takes minutes)."""
+    import tempfile
+    from pathlib import Path
+
+    from delip_pyro.inference.init.start import InitConfig
+    from delip_pyro.inference.training import TrainConfig, Trainer
+
+    torch.manual_seed(seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        tr = Trainer(data, Path(tmp) / "m.pt", seed=seed, guide_config=GuideConfig(move=move, emission=emission, rnn_hidden=rnn_hidden),
+                     config=TrainConfig(**TRAINER_OBJECTIVES[objective]), init_config=InitConfig(method="random"), progress=False)
+        one = torch.tensor(1.0)
+        for _ in range(2):
+            tr._svi_step(tr.sampler.sample(), one, one)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            tr._svi_step(tr.sampler.sample(), one, one)
+        per_step = (time.perf_counter() - t0) / steps
+    return {"objective": objective, "move": move, "emission": tr.guide.config.emission, "rnn_hidden": rnn_hidden, "s_per_step": round(per_step, 4)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=20)
@@ -85,6 +116,9 @@ def main(argv=None) -> int:
     p.add_argument("--rnn-hidden", nargs="+", type=int, default=[10], help="the guide's BiLSTM units (GuideConfig.rnn_hidden)")
     p.add_argument("--elbo", nargs="+", default=["trace"], choices=["trace", "jit"], help="'jit' cannot trace the model's move")
     p.add_argument("--no-epoch", action="store_true", help="skip the full-epoch measurement")
+    p.add_argument("--trainer-objective", nargs="+", default=[], choices=sorted(TRAINER_OBJECTIVES),
+                   help="time the Trainer's own step instead (the smoother with --move and --emission): the ELBO, or the "
+                        "model's gradient at exact grid-posterior paths with the guide by log q of them or by its ELBO")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     args = p.parse_args(argv)
@@ -103,6 +137,12 @@ def main(argv=None) -> int:
         p.error(f"--rnn-hidden must be >= 1, got {min(args.rnn_hidden)}")
     if "jit" in args.elbo and any(m == "model" for c, m, _ in runs if c == "smoother"):
         p.error("--elbo jit cannot trace the model's move (--move model); pass --elbo trace with it")
+    if args.trainer_objective:
+        for objective, move, emission, hidden in itertools.product(args.trainer_objective, args.move, args.emission, args.rnn_hidden):
+            r = bench_trainer(objective, data, args.steps, args.seed, move, emission, hidden)
+            rows.append(r)
+            print(f"trainer {objective:11s} {move:7s} {r['emission']:7s} {hidden:3d} units {r['s_per_step']:.4f} s/step", flush=True)
+        runs = []
     for (combiner, move, emission), hidden, elbo in itertools.product(runs, args.rnn_hidden, args.elbo):
         r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed, move, emission, hidden)
         rows.append(r)
