@@ -142,8 +142,8 @@ def main(argv=None) -> int:
             r = bench_trainer(objective, data, args.steps, args.seed, move, emission, hidden)
             rows.append(r)
             print(f"trainer {objective:11s} {move:7s} {r['emission']:7s} {hidden:3d} units {r['s_per_step']:.4f} s/step", flush=True)
-        runs = []
-    for (combiner, move, emission), hidden, elbo in itertools.product(runs, args.rnn_hidden, args.elbo):
+    bare_runs = [] if args.trainer_objective else runs  # the bare SVI's timings, unless the Trainer's were asked for
+    for (combiner, move, emission), hidden, elbo in itertools.product(bare_runs, args.rnn_hidden, args.elbo):
         r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed, move, emission, hidden)
         rows.append(r)
         print(

@@ -408,6 +408,9 @@ def test_exact_guide_elbo_trains_the_guide_by_its_elbo_and_leaves_the_models_gra
     assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(guide_e, want))
     with pytest.raises(ValueError, match="exact_guide must be 'paths' or 'elbo'"):
         TrainConfig(exact_guide="kl")
+    with pytest.raises(ValueError, match="exact_guide 'elbo' needs model_states 'exact' or exact_states_epochs > 0"):
+        TrainConfig(exact_guide="elbo")
+    assert TrainConfig(exact_guide="elbo", exact_states_epochs=2).exact_guide == "elbo"
 
 
 def test_exact_model_states_follow_the_exact_likelihoods_gradient(data, tmp_path):

@@ -184,6 +184,8 @@ class TrainConfig:
             raise ValueError("model_states 'exact' needs elbo 'trace' and guide_objective 'elbo' (the exact paths train the guide)")
         if self.exact_guide not in ("paths", "elbo"):
             raise ValueError(f"exact_guide must be 'paths' or 'elbo', got {self.exact_guide!r}")
+        if self.exact_guide == "elbo" and self.model_states != "exact" and not self.exact_states_epochs:
+            raise ValueError("exact_guide 'elbo' needs model_states 'exact' or exact_states_epochs > 0 (it is how the guide learns in that phase)")
         if self.reward_states not in ("posterior", "guide"):
             raise ValueError(f"reward_states must be 'posterior' or 'guide', got {self.reward_states!r}")
         if not self.sleep_weight > 0:
