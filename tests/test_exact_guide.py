@@ -127,27 +127,29 @@ def test_bounded_transition_holds_the_mean_in_its_box():
     assert grid[0] < -30 and grid[-1] > 35
 
 
-@pytest.mark.parametrize("move, fit_paths, emission",
-                         [("learned", True, "learned"), ("model", False, "learned"), ("model", False, "model"), ("model", False, "first")])
-def test_exact_start_makes_the_guide_localise_on_a_known_model(move, fit_paths, emission):
+@pytest.mark.parametrize("move, fit_paths, emission, message",
+                         [("learned", True, "learned", "mixture"), ("model", False, "learned", "mixture"), ("model", False, "model", "mixture"),
+                          ("model", False, "first", "mixture"), ("model", False, "model", "knots")])
+def test_exact_start_makes_the_guide_localise_on_a_known_model(move, fit_paths, emission, message):
     """A known-good 1-D model; the smoother guide fitted to its exact posterior places held-out robots,
     with its own move (paths and messages), the model's (the messages alone), or the model's move and
-    emission (the messages of the rest of the episode), or its emission at the first step alone."""
+    emission (the messages of the rest of the episode, as a mixture or on knots), or its emission at
+    the first step alone."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread, as in training: the fit's result depends on the reduction order
     try:
-        _fit_and_check_localisation(move, fit_paths, emission)
+        _fit_and_check_localisation(move, fit_paths, emission, message)
     finally:
         torch.set_num_threads(threads)
 
 
-def _fit_and_check_localisation(move, fit_paths, emission):
+def _fit_and_check_localisation(move, fit_paths, emission, message):
     torch.manual_seed(0)
     data = collect_random(300, seed=0)
     model = DelipModel(ModelConfig(latent_dim=1))
     fit_reference_model(model, data, steps=400)
     obs, act, rew = data_tensors(data)
-    guide = DelipGuide(1, GuideConfig(combiner="smoother", move=move, emission=emission), model.config)
+    guide = DelipGuide(1, GuideConfig(combiner="smoother", move=move, emission=emission, message=message), model.config)
     guide.bind_model(model)
     posterior = GridPosterior(model, obs, act, rew, points=161, include_step=emission != "model", include_first_step=emission == "learned")
     exact = exact_log_likelihood(model, obs[:50], act[:50], rew[:50], points=161)
@@ -344,3 +346,70 @@ def test_the_models_emission_is_validated():
         DelipGuide(2, GuideConfig(emission="model"))
     with pytest.raises(RuntimeError, match="bind_model"):
         DelipGuide(1, GuideConfig(emission="model")).emission_maps()
+
+
+def test_a_message_on_knots_is_linear_between_its_knots_and_a_density_when_normalised():
+    """message="knots": the log-message is the head's value at each coarse knot, linear between
+    knots, constant beyond them; normalised, it integrates to 1 over the knots' span."""
+    guide = DelipGuide(1, GuideConfig(emission="model", message="knots", knot_half_width=4.0, message_spacing=0.5))
+    assert guide.n_message_knots == 17 and guide.out_message.out_features == 17
+    values = torch.randn(2, 3, 17, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    coarse = torch.linspace(-4, 4, 17, dtype=torch.float64)
+    at = guide.log_message((values,), coarse)
+    assert torch.allclose(at, values)
+    mid = guide.log_message((values,), coarse[:-1] + 0.25)
+    assert torch.allclose(mid, 0.5 * (values[..., :-1] + values[..., 1:]))
+    assert torch.allclose(guide.log_message((values,), torch.tensor([-9.0, 9.0], dtype=torch.float64)), values[..., [0, -1]])
+    per_point = guide.log_message((values,), coarse[None, None, [3, 3, 8]].expand(2, 3, 3))  # points per step
+    assert torch.allclose(per_point, values[..., [3, 3, 8]])
+    smooth = (-0.5 * coarse**2).expand(2, 3, 17)  # a log-density that varies slowly across a knot
+    fine = torch.linspace(-4, 4, 8001, dtype=torch.float64)
+    density = guide.log_message((smooth,), fine, normalised=True).exp()
+    assert torch.allclose(density.sum(-1) * (fine[1] - fine[0]), torch.ones(2, 3, dtype=torch.float64), atol=2e-3)
+    rough = guide.log_message((values,), fine, normalised=True).exp()  # exact for any values, not a Riemann sum
+    assert torch.allclose(rough.sum(-1) * (fine[1] - fine[0]), torch.ones(2, 3, dtype=torch.float64), atol=2e-3)
+
+
+def test_a_message_on_knots_tilts_the_models_move_and_emission():
+    """message="knots": q(s_t | s_{t-1}) is the model's transition times its emission of the step
+    times the message, normalised; the Pyro guide's sites and ``log_prob`` agree."""
+    from pyro import poutine
+
+    torch.manual_seed(5)
+    model, guide = build(ModelConfig(latent_dim=1), GuideConfig(emission="model", message="knots", knot_spacing=0.02, message_spacing=0.5))
+    coarse = torch.linspace(-24, 24, guide.n_message_knots)
+    with torch.no_grad():
+        model.transition.log_var.fill_(math.log(0.5**2))
+        guide.out_message.weight.zero_(), guide.out_message.bias.copy_(-2.0 * (coarse - 1.0).abs())  # peaked at 1
+    obs, act, rew = torch.rand(2, 9, 3), torch.randint(0, 3, (2, 9)), torch.rand(2, 9)
+    maps = guide.emission_maps()
+    s_prev = torch.tensor([[1.0], [-0.5]])
+    d = guide.step_distribution(torch.zeros(2, guide.config.combiner_hidden), s_prev, prev_action=act[:, 3],
+                                evidence=guide.evidence(maps, obs, act, rew, 4))
+    g = torch.linspace(-6, 6, 24001)
+    loc, scale = model.transition_params(s_prev, act[:, 3])
+    o_loc, o_scale = model.observation_params(g[:, None])
+    for b in range(2):
+        log_e = torch.distributions.Normal(o_loc, o_scale).log_prob(obs[b, 4]).sum(-1)
+        r_loc, r_scale = model.reward_params(g[:, None], act[b, 4].expand(len(g)))
+        log_e = log_e + torch.distributions.Normal(r_loc, r_scale).log_prob(rew[b, 4])
+        log_p = torch.distributions.Normal(loc[b], scale[b]).log_prob(g) + log_e - 2.0 * (g - 1.0).abs()
+        target = torch.exp(log_p - log_p.max())
+        target = target / (target.sum() * float(g[1] - g[0]))
+        q = d.log_prob(torch.stack([g, g], 1)[..., None])[:, b].exp()
+        assert torch.allclose(q.float(), target, atol=0.02 * float(target.max()))
+    tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
+    tr.compute_log_prob()
+    from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-3)
+
+
+def test_a_message_on_knots_is_validated():
+    with pytest.raises(ValueError, match="message='knots' needs emission='model'"):
+        GuideConfig(message="knots")
+    with pytest.raises(ValueError, match="message must be"):
+        GuideConfig(message="grid")
+    with pytest.raises(ValueError, match="message_spacing must be > 0"):
+        GuideConfig(emission="model", message="knots", message_spacing=0.0)
+    with pytest.raises(ValueError, match="message knots"):
+        GuideConfig(emission="model", message="knots", message_spacing=1e-4)

@@ -10,7 +10,7 @@ from delip_pyro.data import collect_random
 from delip_pyro.envs import DoorsPOMDP
 from delip_pyro.inference.guide import GuideConfig
 from delip_pyro.inference.init.grid_em import GridEMConfig, GridFit, LandmarkWarning
-from delip_pyro.inference.init.start import InitConfig, InitializationError, exact_targets, regress_maps, set_transition
+from delip_pyro.inference.init.start import InitConfig, InitializationError, exact_targets, fit_box, regress_maps, set_transition
 from delip_pyro.inference.model import DelipModel, ModelConfig
 from delip_pyro.inference.training import TrainConfig, Trainer
 
@@ -96,6 +96,33 @@ def test_init_config_rejects_bad_values():
         InitConfig(exact_targets="paths")
     with pytest.raises(InitializationError, match="init transition_log_var must be a finite number or None"):
         InitConfig(transition_log_var=float("nan"))
+    with pytest.raises(InitializationError, match="init box must be 'grid' or 'fit'"):
+        InitConfig(box="walls")
+    with pytest.raises(InitializationError, match="init box_step must be > 0"):
+        InitConfig(box_step=0.0)
+
+
+def test_the_box_fit_moves_the_walls_in_to_the_worlds():
+    """On a known model of the task (its walls at +-15) whose box is put at the grid's edges (+-20),
+    the box fit finds walls near the world's, each side separately, and the likelihood rises."""
+    from delip_pyro.inference.init.exact_guide import exact_log_likelihood
+    from delip_pyro.testing import fit_reference_model
+
+    torch.manual_seed(0)
+    data = collect_random(160, seed=4)
+    model = DelipModel(ModelConfig(latent_dim=1, transition="bounded"))
+    fit_reference_model(model, data, steps=300)
+    o, a, r = (torch.as_tensor(x).double() for x in (data.observations, data.actions, data.rewards))
+    a = a.long()
+    with torch.no_grad():
+        model.transition.low.fill_(-20.0), model.transition.high.fill_(20.0)
+    before = exact_log_likelihood(model, o, a, r)
+    box = fit_box(model, o, a, r, InitConfig(box_step=1.0, box_span=8.0))
+    assert box["low"] == pytest.approx(-15.0, abs=1.0) and box["high"] == pytest.approx(15.0, abs=1.0)
+    assert [w for w, _ in box["tried"]["high"]] == [20.0 - k for k in range(9)]
+    assert float(model.transition.low[0]) == box["low"] and float(model.transition.high[0]) == box["high"]
+    assert exact_log_likelihood(model, o, a, r) > before + 0.01  # measured: 2.509 -> 2.524
+    assert fit_box(DelipModel(ModelConfig(latent_dim=1, transition="linear")), o, a, r, InitConfig()) is None  # no box to fit
 
 
 def test_the_exact_start_fits_the_messages_alone_for_the_models_move():
@@ -225,3 +252,15 @@ def test_a_two_dimensional_latent_starts_trains_is_diagnosed_and_plans(data, tmp
     agent.reset(held.observations[0, 0].astype(np.float64), np.random.default_rng(0))
     a = agent.act()
     assert 0 <= a < 3 and agent.last_search.visits.sum() > 0
+
+
+def test_a_start_with_a_fitted_box_reports_its_walls(data, tmp_path):
+    from dataclasses import replace
+
+    tr = _trainer(data, tmp_path / "b.pt", init=replace(FAST_INIT, box="fit", box_step=1.0, box_span=2.0))
+    box = tr.init_report["box"]
+    assert [w for w, _ in box["tried"]["high"]] == [20.0, 19.0, 18.0] and [w for w, _ in box["tried"]["low"]] == [-20.0, -19.0, -18.0]
+    assert float(tr.model.transition.low[0]) == box["low"] and float(tr.model.transition.high[0]) == box["high"]
+    best = max(box["tried"]["low"], key=lambda wl: wl[1])[0]
+    assert box["low"] == best
+    assert _trainer(data, tmp_path / "g.pt").init_report["box"] is None  # the grid's edges, the default

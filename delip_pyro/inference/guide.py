@@ -68,6 +68,13 @@ class GuideConfig:
     knot_spacing: float = 0.05
     knot_half_width: float = 24.0
     knot_window: float = 10.0  # after t = 1, the knots within this many of the move's sds are used
+    # the smoother's backward message: "mixture", a K-component Gaussian mixture (the paper's family);
+    # "knots", a log-message read from the summary at coarse knots every message_spacing over
+    # +-knot_half_width and linear between them, so it can be flat-topped and step-like where the rest
+    # of the episode cuts the latent (emission "model" only: every step is then tilted on knots;
+    # docs/findings.md#a-message-on-knots)
+    message: Literal["mixture", "knots"] = "mixture"
+    message_spacing: float = 0.25
     init_start_spread: float = 5.0  # q(s_1)'s initial components sit at -spread..spread (the prior's scale)
 
     def __post_init__(self) -> None:
@@ -80,9 +87,16 @@ class GuideConfig:
         if self.emission in ("model", "first") and not self.uses_model_move:
             raise ValueError(f"emission={self.emission!r} needs the smoother combiner with the model's move (move='model'), "
                              f"got combiner {self.combiner!r} and move {self.move!r}")
-        for name in ("knot_spacing", "knot_half_width", "knot_window"):
+        if self.message not in ("mixture", "knots"):
+            raise ValueError(f"message must be 'mixture' or 'knots', got {self.message!r}")
+        if self.message == "knots" and self.emission != "model":
+            raise ValueError(f"message='knots' needs emission='model' (every step tilted on knots), got emission {self.emission!r}")
+        for name in ("knot_spacing", "knot_half_width", "knot_window", "message_spacing"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.message == "knots" and not 2 <= 2 * self.knot_half_width / self.message_spacing <= 10_000:
+            raise ValueError(f"knot_half_width / message_spacing gives {2 * self.knot_half_width / self.message_spacing:.0f} "
+                             "message knots; use between 2 and 10,000")
         if self.emission != "learned" and not 2 <= 2 * self.knot_half_width / self.knot_spacing <= 100_000:
             raise ValueError(f"knot_half_width / knot_spacing gives {2 * self.knot_half_width / self.knot_spacing:.0f} "
                              "knots; use between 2 and 100,000")
@@ -196,7 +210,7 @@ class DelipGuide(nn.Module):
             i0 = (torch.round((pred[..., 0].detach().double() - x[0]) / h).long() - W // 2).clamp(0, G - W)
             idx = i0.unsqueeze(-1) + torch.arange(W, device=i0.device)
         knots = x[idx]
-        log_msg = _message_log_density(*message, knots.to(message[1].dtype))
+        log_msg = self.log_message(message, knots.to(message[0].dtype))
         return TiltedNormal(pred, sigma, knots, emission_at(evidence[0], idx, *evidence[1:]) + log_msg.double())
 
     def _mixture_heads(self, H: int, K: int, D: int) -> None:
@@ -216,10 +230,18 @@ class DelipGuide(nn.Module):
         Gaussian backward message ``(logits, means, log-variances)``; ``q(s_1)`` starts from ``N(s_0, sigma_0)``."""
         config = self.config
         self.out_move = nn.Linear(H, 2 * D)
-        self.out_message = nn.Linear(H, K + 2 * K * D)
         self.start_log_scale = nn.Parameter(torch.full((D,), math.log(config.init_start_spread)))
         with torch.no_grad():
             self.out_move.bias[D:] = config.init_log_var
+        if config.message == "knots":
+            # a flat message to begin with: q starts as the model's filter
+            self.out_message = nn.Linear(H, self.n_message_knots)
+            with torch.no_grad():
+                self.out_message.weight.mul_(0.01)
+                self.out_message.bias.zero_()
+            return
+        self.out_message = nn.Linear(H, K + 2 * K * D)
+        with torch.no_grad():
             self.out_message.bias[K + K * D :] = 4.0  # a vague message: q starts as dead reckoning
 
     def set_variance_clamp(self, on: bool) -> None:
@@ -271,11 +293,19 @@ class DelipGuide(nn.Module):
         delta, scales, logits = self._mixture_params(torch.tanh(pre_t), start=start)
         return MixtureOfDiagNormals(s_prev.unsqueeze(-2) + delta, scales, logits)
 
-    def message(self, hid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    @property
+    def n_message_knots(self) -> int:
+        """``message="knots"``: the number of coarse knots the log-message is read at."""
+        return int(round(2 * self.config.knot_half_width / self.config.message_spacing)) + 1
+
+    def message(self, hid: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Smoother combiner: what the step and the rest of the episode say about ``s_t``, as a
-        mixture ``(logits [..., K], means [..., K, D], variances [..., K, D])`` from ``hid [..., H]``."""
+        mixture ``(logits [..., K], means [..., K, D], variances [..., K, D])`` from ``hid [..., H]``;
+        ``message="knots"``: ``(log-values [..., M],)`` at the coarse knots."""
         K, D = self.config.n_components, self.latent_dim
         out = self.out_message(hid)
+        if self.config.message == "knots":
+            return (out,)
         lead = out.shape[:-1]
         means = self.config.init_start_spread * out[..., K : K + K * D].reshape(lead + (K, D))
         log_v = out[..., K + K * D :].reshape(lead + (K, D)).clamp(self.model_config.min_log_var, self.model_config.max_log_var + 4)
@@ -299,18 +329,19 @@ class DelipGuide(nn.Module):
         exact conditional has this form for a Gaussian message. ``parts``: :meth:`_smoother_parts` of
         ``hid``, if already computed. Where the step holds the model's emission
         (:meth:`GuideConfig.tilts`), the move times the emission and the message on knots (:meth:`_tilted_step`)."""
-        delta, sigma, (logits, m, v) = parts if parts is not None else self._smoother_parts(hid)
+        delta, sigma, message = parts if parts is not None else self._smoother_parts(hid)
         if self.config.uses_model_move:
             pred, sigma = self._model_move(s_prev, prev_action, start)
             if self.config.tilts(start):
                 if evidence is None:
                     raise ValueError(f"emission={self.config.emission!r} needs the step's evidence (see DelipGuide.evidence)")
-                return self._tilted_step(pred, sigma, (logits, m, v), evidence, start)
+                return self._tilted_step(pred, sigma, message, evidence, start)
         elif start:
             pred = self.s0.expand_as(s_prev)
             sigma = torch.exp(self.start_log_scale).expand_as(s_prev)
         else:
             pred = s_prev + delta
+        logits, m, v = message
         pred, s2 = pred.unsqueeze(-2), (sigma**2).unsqueeze(-2)
         gain = s2 / (s2 + v)
         agree = -0.5 * ((pred - m) ** 2 / (s2 + v) + torch.log(s2 + v)).sum(-1)
@@ -321,8 +352,28 @@ class DelipGuide(nn.Module):
         message's fit (first coordinate) to a target message given as weighted points, e.g. draws
         from an exact grid smoother's (``points [B, T, S]``) or its whole grid (``points [G]``)."""
         hid = torch.tanh(self._pre_activations(observations, actions, rewards))
-        logits, m, v = self.message(hid)
-        return -(weights * _message_log_density(logits, m, v, points.to(m.dtype))).sum(-1)
+        message = self.message(hid)
+        return -(weights * self.log_message(message, points.to(message[0].dtype), normalised=True)).sum(-1)
+
+    def log_message(self, message: tuple, x: torch.Tensor, normalised: bool = False) -> torch.Tensor:
+        """The message's log-value in the first coordinate at the points ``x [..., S]`` (or ``[S]``,
+        shared) -> ``[..., S]``: a mixture's log-density, or the knots' log-values linear between
+        knots (``normalised``: less the log of its integral over the knots' span, a log-density)."""
+        if self.config.message == "mixture":
+            return _message_log_density(*message, x)
+        values = message[0]
+        L, h = self.config.knot_half_width, self.config.message_spacing
+        u = ((x + L) / h).clamp(0, values.shape[-1] - 1)
+        j = u.detach().floor().clamp(max=values.shape[-1] - 2).long()
+        f = u - j
+        if x.dim() == 1:
+            lo, hi = values[..., j], values[..., j + 1]
+        else:
+            lo, hi = values.gather(-1, j), values.gather(-1, j + 1)
+        out = lo + f * (hi - lo)
+        if normalised:
+            out = out - _log_integral_of_exp_linear(values, h).unsqueeze(-1)
+        return out
 
     def _residual_trajectory(self, pre: torch.Tensor, sample: bool = True):
         """Residual combiner, all steps at once: states ``[B, T, D]``, ``log q`` per step ``[B, T]``
@@ -367,11 +418,11 @@ class DelipGuide(nn.Module):
                     states.append(s)
             elif self.config.combiner == "smoother":  # the heads for every step at once; the loop only multiplies
                 hid = torch.tanh(pre)
-                delta, sigma, (logits, m, v) = self._smoother_parts(hid)
+                delta, sigma, message = self._smoother_parts(hid)
                 maps = self.emission_maps()
                 for t in pyro.markov(range(T)):
                     move_t = (None, None) if delta is None else (delta[:, t], sigma[:, t])
-                    parts = (*move_t, (logits[:, t], m[:, t], v[:, t]))
+                    parts = (*move_t, tuple(x[:, t] for x in message))
                     a_prev = actions[:, t - 1] if t > 0 else None
                     ev = self.evidence(maps, observations, actions, rewards, t)
                     with poutine.scale(scale=annealing):
@@ -426,6 +477,16 @@ def _message_log_density(logits: torch.Tensor, m: torch.Tensor, v: torch.Tensor,
     x = x.unsqueeze(-2) if x.dim() > 1 else x
     log_pdf = -0.5 * ((x - m0) ** 2 / v0 + torch.log(2 * math.pi * v0))
     return torch.logsumexp(torch.log_softmax(logits, -1)[..., None] + log_pdf, dim=-2)
+
+
+def _log_integral_of_exp_linear(values: torch.Tensor, h: float) -> torch.Tensor:
+    """``log`` of the integral of ``exp`` of the function linear between ``values [..., M]`` at knots
+    ``h`` apart -> ``[...]``; per segment ``h exp((a + b) / 2) sinh(d) / d`` with ``d = (b - a) / 2``."""
+    a, b = values[..., :-1], values[..., 1:]
+    d = (0.5 * (b - a)).abs()
+    dd = d.clamp(min=1e-3)
+    log_sinhc = torch.where(d < 1e-3, d**2 / 6, dd + torch.log1p(-torch.exp(-2 * dd)) - torch.log(2 * dd))
+    return torch.logsumexp(0.5 * (a + b) + log_sinhc, -1) + math.log(h)
 
 
 class _Drawn(TorchDistribution):

@@ -23,7 +23,7 @@ from torch.nn import functional as F
 from ...diagnostics.regions import on_centres
 from ..model import DelipModel
 from ..objectives import fit_guide
-from .exact_guide import GridPosterior, fit_guide_to_posterior
+from .exact_guide import GridPosterior, exact_log_likelihood, fit_guide_to_posterior
 from .grid_em import GridEMConfig, GridFit, fit_grid_em
 
 
@@ -69,6 +69,15 @@ class InitConfig:
     # joint SVI fell to 2.3-2.9; on small data it overfits unless the reward's sd is bounded
     # (ModelConfig.reward_min_log_var; docs/findings.md#the-rewards-bound-on-the-starts-own-variances)
     variances: Literal["clamp", "fit"] = "clamp"
+    # the bounded transition's box: "grid", the grid's edges (+-GridEMConfig.half_width), beyond which
+    # the grid's moves stop; "fit", each wall moved in from there, in steps of box_step up to box_span,
+    # to where the model's exact likelihood of box_episodes training episodes is highest. The grid's box
+    # lets a robot pushed against a wall walk on into a wide wall zone, which the task's robot does not
+    # (docs/findings.md#the-box-at-the-walls)
+    box: Literal["grid", "fit"] = "grid"
+    box_step: float = 0.5
+    box_span: float = 8.0
+    box_episodes: int = 500
 
     def __post_init__(self) -> None:
         if self.method not in ("random", "grid-em"):
@@ -89,6 +98,11 @@ class InitConfig:
         for name in ("regress_lr", "guide_lr"):
             if not getattr(self, name) > 0:
                 raise InitializationError(f"init {name} must be > 0, got {getattr(self, name)}")
+        if self.box not in ("grid", "fit"):
+            raise InitializationError(f"init box must be 'grid' or 'fit', got {self.box!r}")
+        if not (self.box_step > 0 and self.box_span >= self.box_step and self.box_episodes >= 1):
+            raise InitializationError(f"init box_step must be > 0, box_span >= box_step and box_episodes >= 1, "
+                                      f"got {self.box_step}, {self.box_span} and {self.box_episodes}")
         if self.transition_log_var is not None and not math.isfinite(self.transition_log_var):
             raise InitializationError(f"init transition_log_var must be a finite number or None, got {self.transition_log_var!r}")
 
@@ -206,6 +220,38 @@ def set_transition(model: DelipModel, moves: tuple[float, ...], bound: float | N
             tr.log_var.fill_(log_var)
 
 
+def _box_episodes(observations, actions, rewards, n: int, config: InitConfig) -> tuple:
+    """The training episodes the box is scored on: those after the grid EM's first ``n`` if there are
+    ``config.box_episodes`` of them, else the first ones."""
+    m = config.box_episodes
+    sl = slice(n, n + m) if len(actions) >= n + m else slice(0, min(m, len(actions)))
+    return observations[sl].double(), actions[sl], None if rewards is None else rewards[sl].double()
+
+
+def fit_box(model: DelipModel, obs, act, rew, config: InitConfig) -> dict | None:
+    """Move the bounded transition's walls in from the grid's edges, first the upper then the lower,
+    each to the candidate (``config.box_step`` apart over ``config.box_span``) with the highest exact
+    log-likelihood per step of the episodes; returns the walls and each candidate's likelihood
+    (None for an unbounded transition, which has no box)."""
+    tr = model.transition
+    if not getattr(tr, "bounded", False):
+        return None
+    tried = {}
+    for side, sign in (("high", 1.0), ("low", -1.0)):
+        wall = getattr(tr, side)
+        edge = float(wall.detach()[0])
+        scores = []
+        for k in range(int(config.box_span / config.box_step + 1e-9) + 1):
+            with torch.no_grad():
+                wall[0] = edge - sign * k * config.box_step
+            scores.append((exact_log_likelihood(model, obs, act, rew), float(wall.detach()[0])))
+        best = max(scores)
+        with torch.no_grad():
+            wall[0] = best[1]
+        tried[side] = [[round(w, 3), round(ll, 4)] for ll, w in scores]
+    return {"low": float(tr.low.detach()[0]), "high": float(tr.high.detach()[0]), "tried": tried}
+
+
 def initialize_from_grid_em(
     model: DelipModel,
     guide,
@@ -249,6 +295,8 @@ def initialize_from_grid_em(
     errors = regress_maps(model, fit, config, seed=seed)
     if config.variances == "fit":  # the guide's start fits the posterior of the model with those variances
         model.set_variance_clamp(False, parts=("observation", "reward"))
+    t_box = time.perf_counter()
+    box = fit_box(model, *_box_episodes(observations, actions, rewards, n, config), config) if config.box == "fit" else None
     t2 = time.perf_counter()
     torch.manual_seed(seed)
     guide_losses = _start_guide(model, guide, observations, actions, rewards, config, seed, progress)
@@ -263,16 +311,18 @@ def initialize_from_grid_em(
         "landmark_search": fit.landmark_search,  # given or found (find_landmarks: persistence per signal and action)
         "landmark_distance": fit.landmark_distance,
         "grid_log_likelihood_per_step": fit.final_ll,
+        "box": box,  # the transition's walls and the likelihood of each tried (init box "fit"); None: the grid's edges
         "doors_along_latent": doors,
         **errors,
         "guide_start": config.guide_start,
         "exact_targets": exact_targets(config, guide.config) if config.guide_start == "exact" else None,
         "guide_loss_first_last": [guide_losses[0], float(sum(guide_losses[-50:]) / len(guide_losses[-50:]))] if guide_losses else None,
-        "seconds": {"grid_em": round(t1 - t0, 1), "regression": round(t2 - t1, 1), "guide": round(t3 - t2, 1)},
+        "seconds": {"grid_em": round(t1 - t0, 1), "regression": round(t_box - t1, 1), "box": round(t2 - t_box, 1), "guide": round(t3 - t2, 1)},
     }
     if log:
         source = (fit.landmark_search or {}).get("source", "not used")
-        log(f"grid-em start: landmarks {report['landmarks']} ({source}), moves {report['moves']}, doors along the latent {doors}, regression rmse "
+        walls = "" if box is None else f", the transition's walls at {box['low']:+.1f} and {box['high']:+.1f}"
+        log(f"grid-em start: landmarks {report['landmarks']} ({source}), moves {report['moves']}{walls}, doors along the latent {doors}, regression rmse "
             f"{errors['observation_rmse']:.3f}, {report['seconds']}")
     return report
 
