@@ -383,7 +383,7 @@ def test_exact_guide_elbo_trains_the_guide_by_its_elbo_and_leaves_the_models_gra
 
     def grads(exact_guide):
         tr = _trainer(data, tmp_path / f"{exact_guide}.pt", max_epochs=1, model_states="exact", exact_guide=exact_guide, clamp_epochs=0)
-        assert f"the guide learns by {'its ELBO' if exact_guide == 'elbo' else 'log q'}" in tr.schedule.describe()
+        assert f"the guide learns by {'log q' if exact_guide == 'paths' else 'its ELBO'}" in tr.schedule.describe()
         idx = torch.arange(16)
         args = (tr.obs[idx], tr.act[idx], idx, torch.tensor(1.0), torch.tensor(1.0), tr.rew[idx])
         for p in list(tr.model.parameters()) + list(tr.guide.parameters()):
@@ -406,10 +406,17 @@ def test_exact_guide_elbo_trains_the_guide_by_its_elbo_and_leaves_the_models_gra
     want = torch.autograd.grad(tr._guide_elbo_loss(paths, *args[:5], args[5], len(tr.act)), tr._guide_params(), allow_unused=True)
     want = [torch.zeros_like(p) if g is None else g for p, g in zip(tr._guide_params(), want)]
     assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(guide_e, want))
-    with pytest.raises(ValueError, match="exact_guide must be 'paths' or 'elbo'"):
+    # "both": the sum of the two guide terms, the model's gradient still the exact one
+    pyro.clear_param_store()
+    tr_b, _, model_b, guide_b = grads("both")
+    assert "and log q of those paths" in tr_b.schedule.describe()
+    assert all(torch.allclose(a, b) for a, b in zip(model_b, model_p))
+    assert all(torch.allclose(b, e + p, atol=1e-4) for b, e, p in zip(guide_b, guide_e, guide_p))
+    with pytest.raises(ValueError, match="exact_guide must be 'paths', 'elbo' or 'both'"):
         TrainConfig(exact_guide="kl")
-    with pytest.raises(ValueError, match="exact_guide 'elbo' needs model_states 'exact' or exact_states_epochs > 0"):
-        TrainConfig(exact_guide="elbo")
+    for how in ("elbo", "both"):
+        with pytest.raises(ValueError, match=f"exact_guide '{how}' needs model_states 'exact' or exact_states_epochs > 0"):
+            TrainConfig(exact_guide=how)
     assert TrainConfig(exact_guide="elbo", exact_states_epochs=2).exact_guide == "elbo"
 
 

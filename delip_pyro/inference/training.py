@@ -145,7 +145,9 @@ class TrainConfig:
     # how the amortised guide learns while the model's gradient is at exact paths: "paths", log q of
     # those paths (the forward KL); "elbo", the guide's ELBO gradient with the model held in that term
     # (the reverse KL, the paper's guide objective), so the model follows its exact likelihood alone
-    exact_guide: Literal["paths", "elbo"] = "paths"
+    # "both": their sum, so the ELBO's fit is also pulled to cover every exact path (a guide that
+    # commits to a wrong start pays for it in every later step: docs/findings.md#the-transitions-walls)
+    exact_guide: Literal["paths", "elbo", "both"] = "paths"
     # Rewards-Only: where the reward net learns. "posterior": at paths drawn once per episode from the
     # pretrained model's own reward-free posterior (exact on a grid for a 1-D latent, the particle
     # smoother otherwise), reward_paths of them; "guide": at the pretrained guide's states
@@ -182,10 +184,10 @@ class TrainConfig:
             raise ValueError(f"model_states must be 'guide' or 'exact', got {self.model_states!r}")
         if self.model_states == "exact" and (self.guide_objective != "elbo" or self.elbo != "trace"):
             raise ValueError("model_states 'exact' needs elbo 'trace' and guide_objective 'elbo' (the exact paths train the guide)")
-        if self.exact_guide not in ("paths", "elbo"):
-            raise ValueError(f"exact_guide must be 'paths' or 'elbo', got {self.exact_guide!r}")
-        if self.exact_guide == "elbo" and self.model_states != "exact" and not self.exact_states_epochs:
-            raise ValueError("exact_guide 'elbo' needs model_states 'exact' or exact_states_epochs > 0 (it is how the guide learns in that phase)")
+        if self.exact_guide not in ("paths", "elbo", "both"):
+            raise ValueError(f"exact_guide must be 'paths', 'elbo' or 'both', got {self.exact_guide!r}")
+        if self.exact_guide != "paths" and self.model_states != "exact" and not self.exact_states_epochs:
+            raise ValueError(f"exact_guide {self.exact_guide!r} needs model_states 'exact' or exact_states_epochs > 0 (it is how the guide learns in that phase)")
         if self.reward_states not in ("posterior", "guide"):
             raise ValueError(f"reward_states must be 'posterior' or 'guide', got {self.reward_states!r}")
         if not self.sleep_weight > 0:
@@ -255,7 +257,8 @@ class Schedule:
 
         optional = "" if self.maps_held_until <= 0 else f"observation and reward means held: {span(self.maps_held_until)}; "
         if self.exact_throughout or self.exact_states_until > 0:
-            by = "log q of those paths" if self.exact_guide == "paths" else "its ELBO, the model held in that term"
+            by = {"paths": "log q of those paths", "elbo": "its ELBO, the model held in that term",
+                  "both": "its ELBO, the model held in that term, and log q of those paths"}[self.exact_guide]
             when = "every epoch" if self.exact_throughout else span(self.exact_states_until)
             optional += f"the model's gradient at exact posterior paths: {when} (the guide learns by {by}); "
         return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; {optional}"
@@ -556,6 +559,8 @@ class Trainer:
         if self._svi_exact:
             if c.exact_guide == "elbo":
                 return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, self._guide_elbo_loss, self._guide_params)
+            if c.exact_guide == "both":
+                return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, self._guide_both_loss, self._guide_params)
             return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, self._guide_path_loss)
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
@@ -610,6 +615,11 @@ class Trainer:
         """The amortised guide's ELBO loss on the batch (Trace_ELBO; ``paths`` unused): the SVI step takes
         its gradient for the guide's parameters only (``_guide_params``)."""
         return Trace_ELBO().differentiable_loss(self._model_fn, self._guide_fn, obs, act, index, annealing, temper, rew, n_total=n_total)
+
+    def _guide_both_loss(self, paths, obs, act, index, annealing, temper, rew, n_total: int) -> torch.Tensor:
+        """The guide's ELBO loss plus its ``-log q`` of the exact paths (``exact_guide`` "both")."""
+        args = (paths, obs, act, index, annealing, temper, rew, n_total)
+        return self._guide_elbo_loss(*args) + self._guide_path_loss(*args)
 
     def _guide_params(self) -> list[torch.Tensor]:
         """The guide's trainable parameters, as its ELBO term's gradient targets."""
@@ -867,7 +877,7 @@ class Trainer:
             "model_trained": self.epoch - 1 >= self.schedule.model_held_until,
             # where the model's gradient took its states, and by what the guide learned, this epoch
             "model_states": "exact" if self._svi_exact else ("posterior paths" if self.path_guide is not None else "guide"),
-            "guide_learns": (("exact paths" if c.exact_guide == "paths" else "elbo") if self._svi_exact
+            "guide_learns": ({"paths": "exact paths", "elbo": "elbo", "both": "elbo and exact paths"}[c.exact_guide] if self._svi_exact
                              else "held" if c.mode == "rewards-only" else c.guide_objective),
             "annealing": float(ann),
             "likelihood_scale": float(temper),

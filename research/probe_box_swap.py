@@ -1,0 +1,88 @@
+"""Where does a trained guide's gap sit, and how much of it is the transition's box?
+
+For each ``delip train`` checkpoint (1-D latent, bounded transition): the held-out gap per episode
+(exact log-likelihood on a fine grid less the ELBO, the mean of ``--draws`` guide draws), its
+share in the worst tenth of episodes and in episodes where the robot pushes against a wall
+(a reward of -1). Then the start's box fit (``init.start.fit_box``, on training episodes 2,000-2,500
+of the checkpoint's seed) moves the walls in, nothing retrained, and the same figures are printed
+again. The guide reads its move from the model, so it follows the new walls at once.
+
+    python research/probe_box_swap.py runs/hyb_s0/seed0.pt:0 runs/hyb_s1/seed1.pt:1 --episodes 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+from pyro import poutine
+
+from delip_pyro import __version__
+from delip_pyro.data import collect_random, data_tensors
+from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET
+from delip_pyro.envs.doors import layout
+from delip_pyro.inference.init.exact_guide import exact_log_likelihoods
+from delip_pyro.inference.init.start import InitConfig, fit_box
+from delip_pyro.inference.loading import load_model_and_guide
+
+
+@torch.no_grad()
+def elbo_per_episode(model, guide, obs, act, rew, draws: int) -> np.ndarray:
+    """The ELBO of each episode ``[N]`` (nats), the mean over ``draws`` guide draws."""
+    T, out = act.shape[1], []
+    for _ in range(draws):
+        gt = poutine.trace(lambda: guide.guide(obs, act, rew, register=False)).get_trace()
+        mt = poutine.trace(poutine.replay(lambda: model.model(obs, act, rew, register=False), trace=gt)).get_trace()
+        mt.compute_log_prob()
+        gt.compute_log_prob()
+        log_p = sum(s["log_prob"] for n, s in mt.nodes.items() if s["type"] == "sample" and n != "trajectories")
+        log_q = sum(gt.nodes[f"s_{t + 1}"]["log_prob"] for t in range(T))
+        out.append((log_p - log_q).numpy())
+    return np.mean(out, 0)
+
+
+def figures(model, guide, obs, act, rew, pressed, draws: int, points: int, seed: int) -> dict:
+    """Exact, ELBO and gap per step, the median episode's gap per step and where the gap sits."""
+    torch.manual_seed(seed)
+    exact = exact_log_likelihoods(model, obs, act, rew, points=points, chunk=50).numpy()
+    gap = exact - elbo_per_episode(model, guide, obs, act, rew, draws)
+    n, T = act.shape
+    worst = np.sort(gap)[::-1][: max(1, n // 10)]
+    return {"exact": round(exact.sum() / (n * T), 3), "elbo": round((exact - gap).sum() / (n * T), 3), "gap": round(gap.sum() / (n * T), 3),
+            "median_episode_gap": round(float(np.median(gap)) / T, 3), "worst_tenth_share": round(float(worst.sum() / gap.sum()), 2),
+            "wall_episodes_share": round(float(gap[pressed].sum() / gap.sum()), 2), "wall_episodes": round(float(pressed.mean()), 2)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoints", nargs="+", help="PATH:SEED, the seed the checkpoint's data were drawn with")
+    p.add_argument("--episodes", type=int, default=200, help="fresh held-out episodes")
+    p.add_argument("--draws", type=int, default=2)
+    p.add_argument("--points", type=int, default=961, help="grid points of the exact likelihood (241 is coarse for a transition sd of 0.08)")
+    p.add_argument("--layout", default="task")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    env = layout(args.layout)
+    for spec in args.checkpoints:
+        path, seed = spec.rsplit(":", 1)
+        seed = int(seed)
+        model, guide, _ = load_model_and_guide(path)
+        held = collect_random(args.episodes, seed=HELDOUT_SEED_OFFSET + seed, config=env)
+        obs, act, rew = data_tensors(held, "cpu", with_rewards=True)
+        pressed = ((rew < -0.5).sum(1) > 0).numpy()
+        row = {"checkpoint": path, "seed": seed, "walls": [float(model.transition.low.detach()[0]), float(model.transition.high.detach()[0])]}
+        row["before"] = figures(model, guide, obs, act, rew, pressed, args.draws, args.points, seed)
+        train = collect_random(2500, seed=seed, config=env)
+        to, ta, tr = data_tensors(train, "cpu", with_rewards=True)
+        box = fit_box(model, to[2000:].double(), ta[2000:], tr[2000:].double(), InitConfig())
+        row["fitted_walls"] = [box["low"], box["high"]]
+        row["after"] = figures(model, guide, obs, act, rew, pressed, args.draws, args.points, seed)
+        row["version"] = __version__
+        print(json.dumps(row), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
