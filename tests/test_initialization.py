@@ -263,4 +263,5 @@ def test_a_start_with_a_fitted_box_reports_its_walls(data, tmp_path):
     assert float(tr.model.transition.low[0]) == box["low"] and float(tr.model.transition.high[0]) == box["high"]
     best = max(box["tried"]["low"], key=lambda wl: wl[1])[0]
     assert box["low"] == best
-    assert _trainer(data, tmp_path / "g.pt").init_report["box"] is None  # the grid's edges, the default
+    assert InitConfig().box == "fit"  # the default
+    assert _trainer(data, tmp_path / "g.pt", init=replace(FAST_INIT, box="grid")).init_report["box"] is None  # the grid's edges

@@ -69,12 +69,13 @@ class InitConfig:
     # joint SVI fell to 2.3-2.9; on small data it overfits unless the reward's sd is bounded
     # (ModelConfig.reward_min_log_var; docs/findings.md#the-rewards-bound-on-the-starts-own-variances)
     variances: Literal["clamp", "fit"] = "clamp"
-    # the bounded transition's box: "grid", the grid's edges (+-GridEMConfig.half_width), beyond which
-    # the grid's moves stop; "fit", each wall moved in from there, in steps of box_step up to box_span,
-    # to where the model's exact likelihood of box_episodes training episodes is highest. The grid's box
-    # lets a robot pushed against a wall walk on into a wide wall zone, which the task's robot does not
-    # (docs/findings.md#the-box-at-the-walls)
-    box: Literal["grid", "fit"] = "grid"
+    # the bounded transition's box: "fit", each wall moved in from the grid's edges, in steps of
+    # box_step up to box_span, to where the model's exact likelihood of box_episodes training episodes
+    # is highest; "grid", the grid's edges (+-GridEMConfig.half_width), beyond which the grid's moves
+    # stop. The grid's box lets a robot pushed against a wall walk on into a wide wall zone, which the
+    # task's robot does not; fitted, the default's guide R^2 rose on 5 seeds of 5 and every door
+    # stayed (docs/findings.md#the-transitions-walls)
+    box: Literal["grid", "fit"] = "fit"
     box_step: float = 0.5
     box_span: float = 8.0
     box_episodes: int = 500
