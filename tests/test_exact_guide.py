@@ -247,6 +247,26 @@ def test_the_models_move_is_read_not_trained_by_the_guide():
     assert states.grad is not None and states.grad[:, :-1].abs().sum() > 0
 
 
+def _tilted_step_against_the_product(model, guide, obs, act, rew, s_prev, g, log_message):
+    """The guide's step ``q(s_5 | s_4 = s_prev)`` and, per episode, its density on the points ``g``
+    beside the brute-force product of the model's transition, its emission of step 5 and
+    ``exp(log_message)`` on ``g``, normalised: ``(d, [(q, target), ...])``."""
+    d = guide.step_distribution(torch.zeros(2, guide.config.combiner_hidden), s_prev, prev_action=act[:, 3],
+                                evidence=guide.evidence(guide.emission_maps(), obs, act, rew, 4))
+    loc, scale = model.transition_params(s_prev, act[:, 3])
+    o_loc, o_scale = model.observation_params(g[:, None])
+    pairs = []
+    for b in range(len(s_prev)):
+        log_e = torch.distributions.Normal(o_loc, o_scale).log_prob(obs[b, 4]).sum(-1)
+        r_loc, r_scale = model.reward_params(g[:, None], act[b, 4].expand(len(g)))
+        log_e = log_e + torch.distributions.Normal(r_loc, r_scale).log_prob(rew[b, 4])
+        log_p = torch.distributions.Normal(loc[b], scale[b]).log_prob(g) + log_e + log_message
+        target = torch.exp(log_p - log_p.max())
+        target = target / (target.sum() * float(g[1] - g[0]))
+        pairs.append((d.log_prob(torch.stack([g, g], 1)[..., None])[:, b].exp(), target))
+    return d, pairs
+
+
 def test_the_models_emission_makes_the_step_the_models_move_times_its_emission():
     """emission="model": with a vague message, q(s_t | s_{t-1}) is the model's transition times its
     emission of the step, normalised; the Pyro guide, ``log_prob`` and ``sample_states`` agree."""
@@ -258,21 +278,9 @@ def test_the_models_emission_makes_the_step_the_models_move_times_its_emission()
         model.transition.log_var.fill_(math.log(0.3**2))
         guide.out_message.weight.zero_(), guide.out_message.bias[-4:].fill_(guide.model_config.max_log_var + 4)
     obs, act, rew = torch.rand(2, 9, 3), torch.randint(0, 3, (2, 9)), torch.rand(2, 9)
-    maps = guide.emission_maps()
-    s_prev = torch.tensor([[1.0], [-2.0]])
-    d = guide.step_distribution(torch.zeros(2, guide.config.combiner_hidden), s_prev, prev_action=act[:, 3],
-                                evidence=guide.evidence(maps, obs, act, rew, 4))
     g = torch.linspace(-5, 5, 20001)
-    loc, scale = model.transition_params(s_prev, act[:, 3])
-    o_loc, o_scale = model.observation_params(g[:, None])
-    for b in range(2):
-        log_e = torch.distributions.Normal(o_loc, o_scale).log_prob(obs[b, 4]).sum(-1)
-        r_loc, r_scale = model.reward_params(g[:, None], act[b, 4].expand(len(g)))
-        log_e = log_e + torch.distributions.Normal(r_loc, r_scale).log_prob(rew[b, 4])
-        log_p = torch.distributions.Normal(loc[b], scale[b]).log_prob(g) + log_e
-        target = torch.exp(log_p - log_p.max())
-        target = target / (target.sum() * float(g[1] - g[0]))
-        q = d.log_prob(torch.stack([g, g], 1)[..., None])[:, b].exp()
+    d, pairs = _tilted_step_against_the_product(model, guide, obs, act, rew, torch.tensor([[1.0], [-2.0]]), g, torch.zeros_like(g))
+    for b, (q, target) in enumerate(pairs):
         assert torch.allclose(q.float(), target, atol=0.02 * float(target.max()))
         assert float(d.mean[b]) == pytest.approx(float((g * target).sum() * (g[1] - g[0])), abs=0.01)
     tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
@@ -382,21 +390,9 @@ def test_a_message_on_knots_tilts_the_models_move_and_emission():
         model.transition.log_var.fill_(math.log(0.5**2))
         guide.out_message.weight.zero_(), guide.out_message.bias.copy_(-2.0 * (coarse - 1.0).abs())  # peaked at 1
     obs, act, rew = torch.rand(2, 9, 3), torch.randint(0, 3, (2, 9)), torch.rand(2, 9)
-    maps = guide.emission_maps()
-    s_prev = torch.tensor([[1.0], [-0.5]])
-    d = guide.step_distribution(torch.zeros(2, guide.config.combiner_hidden), s_prev, prev_action=act[:, 3],
-                                evidence=guide.evidence(maps, obs, act, rew, 4))
     g = torch.linspace(-6, 6, 24001)
-    loc, scale = model.transition_params(s_prev, act[:, 3])
-    o_loc, o_scale = model.observation_params(g[:, None])
-    for b in range(2):
-        log_e = torch.distributions.Normal(o_loc, o_scale).log_prob(obs[b, 4]).sum(-1)
-        r_loc, r_scale = model.reward_params(g[:, None], act[b, 4].expand(len(g)))
-        log_e = log_e + torch.distributions.Normal(r_loc, r_scale).log_prob(rew[b, 4])
-        log_p = torch.distributions.Normal(loc[b], scale[b]).log_prob(g) + log_e - 2.0 * (g - 1.0).abs()
-        target = torch.exp(log_p - log_p.max())
-        target = target / (target.sum() * float(g[1] - g[0]))
-        q = d.log_prob(torch.stack([g, g], 1)[..., None])[:, b].exp()
+    _, pairs = _tilted_step_against_the_product(model, guide, obs, act, rew, torch.tensor([[1.0], [-0.5]]), g, -2.0 * (g - 1.0).abs())
+    for q, target in pairs:
         assert torch.allclose(q.float(), target, atol=0.02 * float(target.max()))
     tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
     tr.compute_log_prob()
