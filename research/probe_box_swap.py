@@ -17,7 +17,6 @@ import json
 
 import numpy as np
 import torch
-from pyro import poutine
 
 from delip_pyro import __version__
 from delip_pyro.data import collect_random, data_tensors
@@ -26,28 +25,16 @@ from delip_pyro.envs.doors import layout
 from delip_pyro.inference.init.exact_guide import exact_log_likelihoods
 from delip_pyro.inference.init.start import InitConfig, fit_box
 from delip_pyro.inference.loading import load_model_and_guide
+from delip_pyro.posterior import log_marginal_likelihood
 
 
-@torch.no_grad()
-def elbo_per_episode(model, guide, obs, act, rew, draws: int) -> np.ndarray:
-    """The ELBO of each episode ``[N]`` (nats), the mean over ``draws`` guide draws."""
-    T, out = act.shape[1], []
-    for _ in range(draws):
-        gt = poutine.trace(lambda: guide.guide(obs, act, rew, register=False)).get_trace()
-        mt = poutine.trace(poutine.replay(lambda: model.model(obs, act, rew, register=False), trace=gt)).get_trace()
-        mt.compute_log_prob()
-        gt.compute_log_prob()
-        log_p = sum(s["log_prob"] for n, s in mt.nodes.items() if s["type"] == "sample" and n != "trajectories")
-        log_q = sum(gt.nodes[f"s_{t + 1}"]["log_prob"] for t in range(T))
-        out.append((log_p - log_q).numpy())
-    return np.mean(out, 0)
-
-
-def figures(model, guide, obs, act, rew, pressed, draws: int, points: int, seed: int) -> dict:
-    """Exact, ELBO and gap per step, the median episode's gap per step and where the gap sits."""
-    torch.manual_seed(seed)
+def figures(model, guide, held, pressed, draws: int, points: int, seed: int) -> dict:
+    """Exact, ELBO (the mean of ``draws`` guide draws per episode) and gap per step, the median
+    episode's gap per step and where the gap sits."""
+    obs, act, rew = data_tensors(held, "cpu", with_rewards=True)
     exact = exact_log_likelihoods(model, obs, act, rew, points=points, chunk=50).numpy()
-    gap = exact - elbo_per_episode(model, guide, obs, act, rew, draws)
+    with torch.no_grad():
+        gap = exact - log_marginal_likelihood(model, guide, held, n_particles=draws, seed=seed)["elbo"]
     n, T = act.shape
     worst = np.sort(gap)[::-1][: max(1, n // 10)]
     return {"exact": round(exact.sum() / (n * T), 3), "elbo": round((exact - gap).sum() / (n * T), 3), "gap": round(gap.sum() / (n * T), 3),
@@ -70,15 +57,14 @@ def main(argv=None) -> int:
         seed = int(seed)
         model, guide, _ = load_model_and_guide(path)
         held = collect_random(args.episodes, seed=HELDOUT_SEED_OFFSET + seed, config=env)
-        obs, act, rew = data_tensors(held, "cpu", with_rewards=True)
-        pressed = ((rew < -0.5).sum(1) > 0).numpy()
+        pressed = (held.rewards < -0.5).any(1)
         row = {"checkpoint": path, "seed": seed, "walls": [float(model.transition.low.detach()[0]), float(model.transition.high.detach()[0])]}
-        row["before"] = figures(model, guide, obs, act, rew, pressed, args.draws, args.points, seed)
+        row["before"] = figures(model, guide, held, pressed, args.draws, args.points, seed)
         train = collect_random(2500, seed=seed, config=env)
         to, ta, tr = data_tensors(train, "cpu", with_rewards=True)
         box = fit_box(model, to[2000:].double(), ta[2000:], tr[2000:].double(), InitConfig())
         row["fitted_walls"] = [box["low"], box["high"]]
-        row["after"] = figures(model, guide, obs, act, rew, pressed, args.draws, args.points, seed)
+        row["after"] = figures(model, guide, held, pressed, args.draws, args.points, seed)
         row["version"] = __version__
         print(json.dumps(row), flush=True)
     return 0

@@ -557,11 +557,10 @@ class Trainer:
         c = self.config
         self._svi_exact = self._exact_phase()
         if self._svi_exact:
-            if c.exact_guide == "elbo":
-                return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, self._guide_elbo_loss, self._guide_params)
-            if c.exact_guide == "both":
-                return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, self._guide_both_loss, self._guide_params)
-            return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, self._guide_path_loss)
+            guide_loss = {"paths": self._guide_path_loss, "elbo": self._guide_elbo_loss, "both": self._guide_both_loss}[c.exact_guide]
+            # a guide loss that runs the model (its ELBO) is backpropagated into the guide's parameters only
+            params = None if c.exact_guide == "paths" else self._guide_params
+            return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, guide_loss, params)
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
             weight = c.sleep_weight if c.guide_objective == "both" else 1.0
