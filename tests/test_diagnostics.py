@@ -161,7 +161,10 @@ def test_exact_states_judge_the_model_apart_from_its_guide():
     assert exact["alignment"]["guide_r2_position_on_latent"] == pytest.approx(by_guide["alignment"]["r2_position_on_latent"])
     # the guide's posterior mean by its draws is reported beside its mean path
     assert 0.0 <= exact["alignment"]["guide_posterior_mean_r2"] <= 1.0
-    assert evaluate_model(model, guide, held, DiagnosticConfig(guide_draws=0, iwae_particles=0))["alignment"]["guide_posterior_mean_r2"] is None
+    coarse = evaluate_model(model, guide, held, DiagnosticConfig(guide_draws=0, iwae_particles=0, exact_points=241))
+    assert coarse["alignment"]["guide_posterior_mean_r2"] is None
+    # the exact likelihood on the config's grid: 241 points overstate it (tests/test_smoother.py)
+    assert coarse["heldout_log_likelihood_per_step"] > exact["heldout_log_likelihood_per_step"]
     assert exact["heldout_log_likelihood_per_step"] > exact["heldout_elbo_per_step"] and by_guide["heldout_log_likelihood_per_step"] is None
     # the gap in order: ELBO <= IWAE (K = 64) <= exact, each gap the exact value less the bound
     elbo, iwae, ll = (exact[k] for k in ("heldout_elbo_per_step", "heldout_iwae_per_step", "heldout_log_likelihood_per_step"))

@@ -104,3 +104,16 @@ def test_the_smoother_refuses_bad_settings(known_good):
         particle_smoother(model, obs, act, rew, n_particles=0)
     with pytest.raises(ValueError, match="resample_threshold"):
         particle_smoother(model, obs, act, rew, resample_threshold=2.0)
+
+
+def test_the_exact_likelihood_converges_with_the_grids_points(known_good):
+    """The diagnostic's default grid (961 points) is within 0.01 nats per step of one twice as fine,
+    where 241 points overstate the likelihood: a transition narrower than a cell is widened to it."""
+    model, held, _, ll_961 = known_good
+    obs, act, rew = data_tensors(held)
+    ll = {n: exact_state_means(model, obs, act, rew, around=torch.zeros(1, 1, 1), n_grid=n)[1] for n in (241, 1921)}
+    assert abs(ll_961 - ll[1921]) < 0.01
+    assert ll[241] - ll[1921] > 3 * abs(ll_961 - ll[1921])
+    assert DiagnosticConfig().exact_points == 961
+    with pytest.raises(ValueError, match="exact_points must be an integer >= 3"):
+        DiagnosticConfig(exact_points=1)

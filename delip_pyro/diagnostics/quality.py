@@ -55,6 +55,10 @@ class DiagnosticConfig:
     # posterior's (a mean of marginals); the mean path (each step's mean given the previous mean) is
     # reported beside it. 0: skip (docs/findings.md#the-guides-posterior-mean)
     guide_draws: int = 16
+    # points of the exact posterior's grid (1-D latents). With the transition's sd at 0.08, 241 points
+    # overstate the likelihood by up to 0.09 nats per step; 961 are within 0.01 of 1,921
+    # (docs/findings.md#the-exact-grids-resolution)
+    exact_points: int = 961
 
     def __post_init__(self) -> None:
         def count(v) -> bool:
@@ -69,6 +73,8 @@ class DiagnosticConfig:
             v = getattr(self, name)
             if not (count(v) and v >= 0):
                 problems.append(f"{name} must be an integer >= 0 (0: skip), got {v!r}")
+        if not (count(self.exact_points) and self.exact_points >= 3):
+            problems.append(f"exact_points must be an integer >= 3, got {self.exact_points!r}")
         if not (count(self.smoother_episodes) and self.smoother_episodes >= 1):
             problems.append(f"smoother_episodes must be a positive integer, got {self.smoother_episodes!r}")
         if problems:
@@ -167,7 +173,7 @@ def evaluate_model(
     use_exact = config.states == "exact" or (config.states == "auto" and model.latent_dim == 1)
     exact_ll = None
     if use_exact:
-        states, exact_ll = exact_state_means(model, obs, act, rew if has_r else None, around=states)
+        states, exact_ll = exact_state_means(model, obs, act, rew if has_r else None, around=states, n_grid=config.exact_points)
     al = align(states.cpu().numpy(), data.positions, config.alignment)
     elbo = evaluate_elbo(model, guide, data, seed=seed, use_rewards=has_r)
     iwae = elbo_k = None
