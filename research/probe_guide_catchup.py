@@ -5,7 +5,8 @@ Loads a ``delip train`` checkpoint, holds its model, and trains only the guide b
 ``--lr``. Every ``--every`` steps it prints the held-out one-draw ELBO (``--eval-episodes``
 fresh episodes) against the model's exact log-likelihood on the same episodes. A gap that stays
 wide while the ELBO has stopped rising is the family's; one that closes was the training's.
-``--refit mixture|knots`` first replaces the guide by a fresh one with that message, fitted as the
+``--refit mixture|knots`` first replaces the guide by a fresh one with that message (and
+``--message-frame``), fitted as the
 exact start fits it (the messages' cross-entropy with the model's exact grid messages on the
 first 2,000 training episodes, ``--fit-steps`` steps): the two families against the same model.
 
@@ -25,6 +26,7 @@ from pyro.optim import ClippedAdam
 
 from delip_pyro import __version__
 from delip_pyro.data import collect_random, data_tensors
+from delip_pyro.diagnostics.alignment import align
 from delip_pyro.envs.doors import layout
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET
 from delip_pyro.inference.init.exact_guide import exact_log_likelihood
@@ -47,6 +49,8 @@ def main(argv=None) -> int:
     p.add_argument("--refit", choices=["mixture", "knots"], default=None, help="a fresh guide with this message, fitted by the exact start")
     p.add_argument("--fit-steps", type=int, default=1500)
     p.add_argument("--message-spacing", type=float, default=0.25)
+    p.add_argument("--message-frame", choices=["absolute", "reckoned"], default="absolute",
+                   help="with --refit mixture: the fresh guide's message frame (GuideConfig.message_frame)")
     p.add_argument("--out", default=None, help="JSON lines of the figures")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -78,8 +82,10 @@ def main(argv=None) -> int:
         if step % args.every == 0:
             guide.eval()
             elbo = evaluate_elbo(model, guide, held, seed=args.seed)
+            r2 = align(guide.sample_states(ho, ha, hr if guide.config.reward_input else None, mean=True).numpy(), held.positions).r2
             guide.train()
-            row = {"step": step, "elbo": round(elbo, 3), "exact": round(exact, 3), "gap": round(exact - elbo, 3), "s": round(time.perf_counter() - t0, 1)}
+            row = {"step": step, "elbo": round(elbo, 3), "exact": round(exact, 3), "gap": round(exact - elbo, 3), "guide_r2": round(r2, 4),
+                   "s": round(time.perf_counter() - t0, 1)}
             print(json.dumps(row), flush=True)
             if out:
                 out.write(json.dumps({**row, **vars(args), "version": __version__}) + "\n")
@@ -98,14 +104,14 @@ def _refit(model, guide, args, obs, act, rew):
     from delip_pyro.inference.guide import DelipGuide
     from delip_pyro.inference.init.exact_guide import GridPosterior, fit_guide_to_posterior
 
-    config = replace(guide.config, message=args.refit, message_spacing=args.message_spacing)
+    config = replace(guide.config, message=args.refit, message_spacing=args.message_spacing, message_frame=args.message_frame)
     fresh = DelipGuide(1, config, model.config)
     fresh.bind_model(model)
     m = 2000
     post = GridPosterior(model, obs[:m], act[:m], rew[:m], include_step=not config.tilts(False), include_first_step=not config.tilts(True))
     t0 = time.perf_counter()
     losses = fit_guide_to_posterior(fresh, post, obs[:m], act[:m], rew[:m], args.fit_steps, fit_paths=False, seed=args.seed)
-    print(json.dumps({"refit": args.refit, "fit_loss_first": round(losses[0], 3), "fit_loss_last": round(sum(losses[-50:]) / 50, 3),
+    print(json.dumps({"refit": args.refit, "message_frame": args.message_frame, "fit_loss_first": round(losses[0], 3), "fit_loss_last": round(sum(losses[-50:]) / 50, 3),
                       "s": round(time.perf_counter() - t0, 1)}), flush=True)
     return fresh
 

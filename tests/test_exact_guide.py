@@ -127,29 +127,30 @@ def test_bounded_transition_holds_the_mean_in_its_box():
     assert grid[0] < -30 and grid[-1] > 35
 
 
-@pytest.mark.parametrize("move, fit_paths, emission, message",
-                         [("learned", True, "learned", "mixture"), ("model", False, "learned", "mixture"), ("model", False, "model", "mixture"),
-                          ("model", False, "first", "mixture"), ("model", False, "model", "knots")])
-def test_exact_start_makes_the_guide_localise_on_a_known_model(move, fit_paths, emission, message):
+@pytest.mark.parametrize("move, fit_paths, emission, message, frame",
+                         [("learned", True, "learned", "mixture", "absolute"), ("model", False, "learned", "mixture", "absolute"),
+                          ("model", False, "model", "mixture", "absolute"), ("model", False, "first", "mixture", "absolute"),
+                          ("model", False, "model", "knots", "absolute"), ("model", False, "first", "mixture", "reckoned")])
+def test_exact_start_makes_the_guide_localise_on_a_known_model(move, fit_paths, emission, message, frame):
     """A known-good 1-D model; the smoother guide fitted to its exact posterior places held-out robots,
     with its own move (paths and messages), the model's (the messages alone), or the model's move and
     emission (the messages of the rest of the episode, as a mixture or on knots), or its emission at
-    the first step alone."""
+    the first step alone, with the message in the absolute or the dead-reckoned frame."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread, as in training: the fit's result depends on the reduction order
     try:
-        _fit_and_check_localisation(move, fit_paths, emission, message)
+        _fit_and_check_localisation(move, fit_paths, emission, message, frame)
     finally:
         torch.set_num_threads(threads)
 
 
-def _fit_and_check_localisation(move, fit_paths, emission, message):
+def _fit_and_check_localisation(move, fit_paths, emission, message, frame):
     torch.manual_seed(0)
     data = collect_random(300, seed=0)
     model = DelipModel(ModelConfig(latent_dim=1))
     fit_reference_model(model, data, steps=400)
     obs, act, rew = data_tensors(data)
-    guide = DelipGuide(1, GuideConfig(combiner="smoother", move=move, emission=emission, message=message), model.config)
+    guide = DelipGuide(1, GuideConfig(combiner="smoother", move=move, emission=emission, message=message, message_frame=frame), model.config)
     guide.bind_model(model)
     posterior = GridPosterior(model, obs, act, rew, points=161, include_step=emission != "model", include_first_step=emission == "learned")
     exact = exact_log_likelihood(model, obs[:50], act[:50], rew[:50], points=161)
@@ -409,3 +410,45 @@ def test_a_message_on_knots_is_validated():
         GuideConfig(emission="model", message="knots", message_spacing=0.0)
     with pytest.raises(ValueError, match="message knots"):
         GuideConfig(emission="model", message="knots", message_spacing=1e-4)
+
+
+def test_a_reckoned_message_is_offset_by_the_dead_reckoned_displacement():
+    """message_frame "reckoned": c_t = sum_{k<t} w[a_k], and the message's means move by c_t."""
+    torch.manual_seed(0)
+    _, guide = build(ModelConfig(latent_dim=1), GuideConfig(message_frame="reckoned"))
+    with torch.no_grad():
+        guide.reckon_moves.copy_(torch.tensor([[-1.0], [1.0], [0.25]]))
+    act = torch.tensor([[1, 1, 0, 2, 1]])
+    assert guide.reckoning(act)[0, :, 0].tolist() == [0.0, 1.0, 2.0, 1.0, 1.25]
+    hid = torch.rand(1, 5, guide.config.combiner_hidden)
+    c = guide.reckoning(act)
+    (la, ma, va), (lb, mb, vb) = guide.message(hid), guide.message(hid, c)
+    assert torch.equal(la, lb) and torch.equal(va, vb) and torch.allclose(mb - ma, c.unsqueeze(-2).expand_as(ma))
+    assert DelipGuide(1, GuideConfig()).reckoning(act) is None  # the absolute frame has none
+
+
+@pytest.mark.parametrize("emission", ["first", "model"])
+def test_a_reckoned_guide_scores_its_draws_as_log_prob_does(emission):
+    from pyro import poutine
+
+    torch.manual_seed(2)
+    _, guide = build(ModelConfig(latent_dim=1), GuideConfig(message_frame="reckoned", emission=emission))
+    with torch.no_grad():
+        guide.reckon_moves.copy_(torch.tensor([[-1.0], [1.0], [0.0]]))
+    obs, act, rew = torch.rand(3, 9, 3), torch.randint(0, 3, (3, 9)), torch.rand(3, 9)
+    tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
+    tr.compute_log_prob()
+    from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-4)
+    with pytest.raises(ValueError, match="needs the step's shift"):
+        guide.step_distribution(torch.zeros(1, guide.config.combiner_hidden), torch.zeros(1, 1), start=True,
+                                evidence=guide.evidence(guide.emission_maps(), obs[:1], act[:1], rew[:1], 0))
+
+
+def test_a_reckoned_message_is_validated():
+    with pytest.raises(ValueError, match="message_frame must be"):
+        GuideConfig(message_frame="relative")
+    with pytest.raises(ValueError, match="message_frame='reckoned' needs the smoother combiner with the mixture message"):
+        GuideConfig(message_frame="reckoned", combiner="residual")
+    with pytest.raises(ValueError, match="message_frame='reckoned' needs the smoother combiner with the mixture message"):
+        GuideConfig(message_frame="reckoned", emission="model", message="knots")

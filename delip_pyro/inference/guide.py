@@ -75,6 +75,11 @@ class GuideConfig:
     # docs/findings.md#a-message-on-knots)
     message: Literal["mixture", "knots"] = "mixture"
     message_spacing: float = 0.25
+    # where the mixture message's means are read from: "absolute", the summary alone; "reckoned",
+    # offsets from the episode's dead-reckoned displacement c_t = sum_{k<t} w[a_k] (w [A, D] learned),
+    # which the BiLSTM also reads, so that a start placed from a door seen many steps later is one
+    # number carried back, not a sum the LSTM must form (docs/findings.md#a-dead-reckoned-message)
+    message_frame: Literal["absolute", "reckoned"] = "absolute"
     init_start_spread: float = 5.0  # q(s_1)'s initial components sit at -spread..spread (the prior's scale)
 
     def __post_init__(self) -> None:
@@ -89,6 +94,11 @@ class GuideConfig:
                              f"got combiner {self.combiner!r} and move {self.move!r}")
         if self.message not in ("mixture", "knots"):
             raise ValueError(f"message must be 'mixture' or 'knots', got {self.message!r}")
+        if self.message_frame not in ("absolute", "reckoned"):
+            raise ValueError(f"message_frame must be 'absolute' or 'reckoned', got {self.message_frame!r}")
+        if self.message_frame == "reckoned" and (self.combiner != "smoother" or self.message != "mixture"):
+            raise ValueError(f"message_frame='reckoned' needs the smoother combiner with the mixture message, "
+                             f"got combiner {self.combiner!r} and message {self.message!r}")
         if self.message == "knots" and self.emission != "model":
             raise ValueError(f"message='knots' needs emission='model' (every step tilted on knots), got emission {self.emission!r}")
         for name in ("knot_spacing", "knot_half_width", "knot_window", "message_spacing"):
@@ -144,9 +154,11 @@ class DelipGuide(nn.Module):
         self.latent_dim = D = latent_dim
         self.n_actions = A = model_config.n_actions
         K, H = config.n_components, config.combiner_hidden
-        n_in = model_config.obs_dim + A + (1 if config.reward_input else 0)
+        n_in = model_config.obs_dim + A + (1 if config.reward_input else 0) + (D if config.message_frame == "reckoned" else 0)
         self.rnn = nn.LSTM(n_in, config.rnn_hidden, batch_first=True, bidirectional=True)
         self.s0 = nn.Parameter(torch.zeros(D))
+        if config.message_frame == "reckoned":
+            self.reckon_moves = nn.Parameter(torch.zeros(A, D))  # w: each action's step, learned with the rest
         self.in_summary = nn.Linear(2 * config.rnn_hidden, H)
         self.in_action = nn.Linear(A + 1, H, bias=False)  # a_{t-1} one-hot, or "none" at t=1
         self.in_state = nn.Linear(D, H, bias=False)  # used by the "full" combiner only
@@ -253,6 +265,8 @@ class DelipGuide(nn.Module):
         A = self.n_actions
         a1 = F.one_hot(actions, A).to(observations.dtype)
         parts = [observations, a1]
+        if self.config.message_frame == "reckoned":
+            parts.append(self.reckoning(actions).to(observations.dtype) / self.config.init_start_spread)
         if self.config.reward_input:
             if rewards is None:
                 raise ValueError("this guide reads rewards (reward_input=True) but none were given")
@@ -263,6 +277,14 @@ class DelipGuide(nn.Module):
         prev[:, 0, A] = 1.0
         prev[:, 1:, :A] = a1[:, :-1]
         return self.in_summary(summary), self.in_action(prev)
+
+    def reckoning(self, actions: torch.Tensor) -> torch.Tensor | None:
+        """``message_frame="reckoned"``: the dead-reckoned displacement ``c_t = sum_{k<t} w[a_k]``
+        ``[B, T, D]`` for ``actions [B, T]`` (``c_1 = 0``); None for the absolute frame."""
+        if self.config.message_frame != "reckoned":
+            return None
+        steps = self.reckon_moves[actions]
+        return torch.cumsum(steps, 1) - steps
 
     def _pre_activations(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None) -> torch.Tensor:
         """The combiner's input without ``s_{t-1}`` ``[B, T, H]``: summary and previous action
@@ -282,12 +304,16 @@ class DelipGuide(nn.Module):
         return delta, scales, out[..., :K]
 
     def step_distribution(self, pre_t: torch.Tensor, s_prev: torch.Tensor, start: bool = False,
-                          prev_action: torch.Tensor | None = None, evidence: tuple | None = None) -> TorchDistribution:
+                          prev_action: torch.Tensor | None = None, evidence: tuple | None = None,
+                          shift: torch.Tensor | None = None) -> TorchDistribution:
         """``q(s_t | ...)`` from the step's pre-activation ``[B, H]`` and ``s_{t-1} [B, D]`` (``s_0`` and
         ``start=True`` at ``t = 1``); ``prev_action [B]``: ``a_{t-1}``, which the model's move needs;
-        ``evidence``: the step's :meth:`evidence`, which a step holding the model's emission needs."""
+        ``evidence``: the step's :meth:`evidence`, which a step holding the model's emission needs;
+        ``shift``: the step's :meth:`reckoning`, which a reckoned message needs."""
         if self.config.combiner == "smoother":
-            return self._smoother_step(torch.tanh(pre_t), s_prev, start, prev_action=prev_action, evidence=evidence)
+            if shift is None and self.config.message_frame == "reckoned":
+                raise ValueError("message_frame='reckoned' needs the step's shift (see DelipGuide.reckoning)")
+            return self._smoother_step(torch.tanh(pre_t), s_prev, start, prev_action=prev_action, evidence=evidence, shift=shift)
         if self.config.combiner == "full":
             pre_t = pre_t + self.in_state(s_prev)
         delta, scales, logits = self._mixture_params(torch.tanh(pre_t), start=start)
@@ -298,9 +324,10 @@ class DelipGuide(nn.Module):
         """``message="knots"``: the number of coarse knots the log-message is read at."""
         return int(round(2 * self.config.knot_half_width / self.config.message_spacing)) + 1
 
-    def message(self, hid: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def message(self, hid: torch.Tensor, shift: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
         """Smoother combiner: what the step and the rest of the episode say about ``s_t``, as a
-        mixture ``(logits [..., K], means [..., K, D], variances [..., K, D])`` from ``hid [..., H]``;
+        mixture ``(logits [..., K], means [..., K, D], variances [..., K, D])`` from ``hid [..., H]``,
+        the means offset by ``shift [..., D]`` (:meth:`reckoning`; None: 0);
         ``message="knots"``: ``(log-values [..., M],)`` at the coarse knots."""
         K, D = self.config.n_components, self.latent_dim
         out = self.out_message(hid)
@@ -308,28 +335,32 @@ class DelipGuide(nn.Module):
             return (out,)
         lead = out.shape[:-1]
         means = self.config.init_start_spread * out[..., K : K + K * D].reshape(lead + (K, D))
+        if shift is not None:
+            means = means + shift.to(means.dtype).unsqueeze(-2)
         log_v = out[..., K + K * D :].reshape(lead + (K, D)).clamp(self.model_config.min_log_var, self.model_config.max_log_var + 4)
         return out[..., :K], means, torch.exp(log_v)
 
-    def _smoother_parts(self, hid: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, tuple]:
-        """Smoother combiner, what depends on ``hid [..., H]`` alone (every step at once): the move's
-        ``delta [..., D]`` and ``sigma [..., D]`` (None when the move is the model's), and the message."""
+    def _smoother_parts(self, hid: torch.Tensor, shift: torch.Tensor | None = None) -> tuple[torch.Tensor | None, torch.Tensor | None, tuple]:
+        """Smoother combiner, what depends on ``hid [..., H]`` (and the message's ``shift``) alone, every
+        step at once: the move's ``delta [..., D]`` and ``sigma [..., D]`` (None when the move is the
+        model's), and the message."""
         if self.config.uses_model_move:
-            return None, None, self.message(hid)
+            return None, None, self.message(hid, shift)
         D = self.latent_dim
         move = self.out_move(hid)
         sigma = clamped_scale(move[..., D:], self.clamp_on, self.model_config, transition=True)
-        return move[..., :D], sigma, self.message(hid)
+        return move[..., :D], sigma, self.message(hid, shift)
 
     def _smoother_step(self, hid: torch.Tensor, s_prev: torch.Tensor, start: bool, parts: tuple | None = None,
-                       prev_action: torch.Tensor | None = None, evidence: tuple | None = None) -> TorchDistribution:
+                       prev_action: torch.Tensor | None = None, evidence: tuple | None = None,
+                       shift: torch.Tensor | None = None) -> TorchDistribution:
         """``q(s_t | s_{t-1})`` as the move ``N(s_{t-1} + delta, sigma)`` (``N(s_0, sigma_0)`` at ``t = 1``;
         with ``move="model"`` the model's transition and prior) times the backward message: per
         component the precision-weighted product, weighted by how well the move agrees with it. The
         exact conditional has this form for a Gaussian message. ``parts``: :meth:`_smoother_parts` of
         ``hid``, if already computed. Where the step holds the model's emission
         (:meth:`GuideConfig.tilts`), the move times the emission and the message on knots (:meth:`_tilted_step`)."""
-        delta, sigma, message = parts if parts is not None else self._smoother_parts(hid)
+        delta, sigma, message = parts if parts is not None else self._smoother_parts(hid, shift)
         if self.config.uses_model_move:
             pred, sigma = self._model_move(s_prev, prev_action, start)
             if self.config.tilts(start):
@@ -352,7 +383,7 @@ class DelipGuide(nn.Module):
         message's fit (first coordinate) to a target message given as weighted points, e.g. draws
         from an exact grid smoother's (``points [B, T, S]``) or its whole grid (``points [G]``)."""
         hid = torch.tanh(self._pre_activations(observations, actions, rewards))
-        message = self.message(hid)
+        message = self.message(hid, self.reckoning(actions))
         return -(weights * self.log_message(message, points.to(message[0].dtype), normalised=True)).sum(-1)
 
     def log_message(self, message: tuple, x: torch.Tensor, normalised: bool = False) -> torch.Tensor:
@@ -418,7 +449,7 @@ class DelipGuide(nn.Module):
                     states.append(s)
             elif self.config.combiner == "smoother":  # the heads for every step at once; the loop only multiplies
                 hid = torch.tanh(pre)
-                delta, sigma, message = self._smoother_parts(hid)
+                delta, sigma, message = self._smoother_parts(hid, self.reckoning(actions))
                 maps = self.emission_maps()
                 for t in pyro.markov(range(T)):
                     move_t = (None, None) if delta is None else (delta[:, t], sigma[:, t])
@@ -446,8 +477,10 @@ class DelipGuide(nn.Module):
         if self.config.combiner == "smoother":  # every step at once: the previous states are given
             maps = self.emission_maps()
             ev0, ev = (self.evidence(maps, observations, actions, rewards, t) for t in (0, slice(1, None)))
-            first = self.step_distribution(pre[:, 0], prev[:, 0], start=True, evidence=ev0).log_prob(states[:, 0])
-            rest = self.step_distribution(pre[:, 1:], prev[:, 1:], prev_action=actions[:, :-1], evidence=ev)
+            c = self.reckoning(actions)
+            c0, c1 = (None, None) if c is None else (c[:, 0], c[:, 1:])
+            first = self.step_distribution(pre[:, 0], prev[:, 0], start=True, evidence=ev0, shift=c0).log_prob(states[:, 0])
+            rest = self.step_distribution(pre[:, 1:], prev[:, 1:], prev_action=actions[:, :-1], evidence=ev, shift=c1)
             return first + rest.log_prob(states[:, 1:]).sum(-1)
         return sum(self.step_distribution(pre[:, t], prev[:, t], start=t == 0).log_prob(states[:, t]) for t in range(T))
 
@@ -462,9 +495,10 @@ class DelipGuide(nn.Module):
         s = self.s0.expand(B, -1)
         states = []
         maps = self.emission_maps()
+        c = self.reckoning(actions)
         for t in range(T):
             d = self.step_distribution(pre[:, t], s, start=t == 0, prev_action=actions[:, t - 1] if t > 0 else None,
-                                       evidence=self.evidence(maps, observations, actions, rewards, t))
+                                       evidence=self.evidence(maps, observations, actions, rewards, t), shift=None if c is None else c[:, t])
             s = d.mean if mean else d.sample()
             states.append(s)
         return torch.stack(states, dim=1)
