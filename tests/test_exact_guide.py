@@ -415,7 +415,7 @@ def test_a_message_on_knots_is_validated():
 def test_a_reckoned_message_is_offset_by_the_dead_reckoned_displacement():
     """message_frame "reckoned": c_t = sum_{k<t} w[a_k], and the message's means move by c_t."""
     torch.manual_seed(0)
-    _, guide = build(ModelConfig(latent_dim=1), GuideConfig(message_frame="reckoned"))
+    _, guide = build(ModelConfig(latent_dim=1), GuideConfig(message_frame="reckoned", move="learned"))
     with torch.no_grad():
         guide.reckon_moves.copy_(torch.tensor([[-1.0], [1.0], [0.25]]))
     act = torch.tensor([[1, 1, 0, 2, 1]])
@@ -425,6 +425,12 @@ def test_a_reckoned_message_is_offset_by_the_dead_reckoned_displacement():
     (la, ma, va), (lb, mb, vb) = guide.message(hid), guide.message(hid, c)
     assert torch.equal(la, lb) and torch.equal(va, vb) and torch.allclose(mb - ma, c.unsqueeze(-2).expand_as(ma))
     assert DelipGuide(1, GuideConfig()).reckoning(act) is None  # the absolute frame has none
+    # with the model's move, w is the model's action offsets, read and not trained
+    model, bound = build(ModelConfig(latent_dim=1, transition="bounded"), GuideConfig(message_frame="reckoned", move="model"))
+    with torch.no_grad():
+        model.transition.offset.copy_(torch.tensor([[-1.5], [1.5], [0.0]]))
+    c = bound.reckoning(act)
+    assert c[0, :, 0].tolist() == [0.0, 1.5, 3.0, 1.5, 1.5] and not c.requires_grad
 
 
 @pytest.mark.parametrize("emission", ["first", "model"])

@@ -76,7 +76,8 @@ class GuideConfig:
     message: Literal["mixture", "knots"] = "mixture"
     message_spacing: float = 0.25
     # where the mixture message's means are read from: "absolute", the summary alone; "reckoned",
-    # offsets from the episode's dead-reckoned displacement c_t = sum_{k<t} w[a_k] (w [A, D] learned),
+    # offsets from the episode's dead-reckoned displacement c_t = sum_{k<t} w[a_k] (w [A, D]: the
+    # model's action offsets where the guide reads the model's linear or bounded move, else learned),
     # which the BiLSTM also reads, so that a start placed from a door seen many steps later is one
     # number carried back, not a sum the LSTM must form (docs/findings.md#a-dead-reckoned-message)
     message_frame: Literal["absolute", "reckoned"] = "absolute"
@@ -158,7 +159,7 @@ class DelipGuide(nn.Module):
         self.rnn = nn.LSTM(n_in, config.rnn_hidden, batch_first=True, bidirectional=True)
         self.s0 = nn.Parameter(torch.zeros(D))
         if config.message_frame == "reckoned":
-            self.reckon_moves = nn.Parameter(torch.zeros(A, D))  # w: each action's step, learned with the rest
+            self.reckon_moves = nn.Parameter(torch.zeros(A, D))  # w, where the model's move has no offsets to read
         self.in_summary = nn.Linear(2 * config.rnn_hidden, H)
         self.in_action = nn.Linear(A + 1, H, bias=False)  # a_{t-1} one-hot, or "none" at t=1
         self.in_state = nn.Linear(D, H, bias=False)  # used by the "full" combiner only
@@ -280,10 +281,14 @@ class DelipGuide(nn.Module):
 
     def reckoning(self, actions: torch.Tensor) -> torch.Tensor | None:
         """``message_frame="reckoned"``: the dead-reckoned displacement ``c_t = sum_{k<t} w[a_k]``
-        ``[B, T, D]`` for ``actions [B, T]`` (``c_1 = 0``); None for the absolute frame."""
+        ``[B, T, D]`` for ``actions [B, T]`` (``c_1 = 0``); None for the absolute frame. ``w`` is the
+        model's action offsets (read, not trained) where the guide's move is the model's linear or
+        bounded transition, so that the frame follows the model's moves as joint training changes
+        them; else the guide's own ``reckon_moves``."""
         if self.config.message_frame != "reckoned":
             return None
-        steps = self.reckon_moves[actions]
+        offsets = getattr(getattr(self._move_model, "transition", None), "offset", None) if self.config.uses_model_move else None
+        steps = (self.reckon_moves if offsets is None else offsets.detach())[actions]
         return torch.cumsum(steps, 1) - steps
 
     def _pre_activations(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None) -> torch.Tensor:
