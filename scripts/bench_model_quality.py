@@ -59,6 +59,7 @@ def main(argv=None) -> int:
     mc, gc = ModelConfig(**json.loads(args.model)), GuideConfig(**json.loads(args.guide))
     ic, grc = InitConfig(**json.loads(args.init)), GridEMConfig(**json.loads(args.grid))
     rows = []
+    dc = DiagnosticConfig()
     for seed in args.seeds:
         ck = out / f"seed{seed}.pt"
         data = collect_random(args.episodes, seed=seed, config=env)
@@ -68,7 +69,7 @@ def main(argv=None) -> int:
         minutes = (time.perf_counter() - t0) / 60
         model, guide, _ = load_model_and_guide(ck)
         held = collect_random(args.eval_episodes, seed=HELDOUT_SEED_OFFSET + seed, config=env)
-        res = evaluate_model(model, guide, held, DiagnosticConfig(), seed=seed)
+        res = evaluate_model(model, guide, held, dc, seed=seed)
         plot_diagnostic(res, out / f"seed{seed}.png")
         res.pop("grid")
         row = {
@@ -103,7 +104,7 @@ def main(argv=None) -> int:
     print(f"guide_r2_min: {_worst(rows, 'guide_r2', min)} elbo_gap_max: {_worst(rows, 'elbo_gap_per_step', max)} "
           f"exact_vs_start_min: {_worst(rows, 'exact_vs_start', min)} guide_posterior_mean_r2_min: {_worst(rows, 'guide_posterior_mean_r2', min)} "
           f"elbo_many_draws_gap_max: {_worst(rows, 'elbo_many_draws_gap_per_step', max)}")
-    atomic_write_json(out / "summary.json", {"rows": rows, "successes": ok, **run_metadata(None, {"train": tc.to_dict(), "model": mc.to_dict(), "guide": gc.to_dict(), "init": ic.to_dict(), "grid": grc.to_dict()}, seeds=args.seeds)})
+    atomic_write_json(out / "summary.json", {"rows": rows, "successes": ok, **run_metadata(None, {"train": tc.to_dict(), "model": mc.to_dict(), "guide": gc.to_dict(), "init": ic.to_dict(), "grid": grc.to_dict(), "diagnostic": dc.to_dict()}, seeds=args.seeds)})
     return 0
 
 
