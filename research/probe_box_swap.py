@@ -20,12 +20,12 @@ import torch
 
 from delip_pyro import __version__
 from delip_pyro.data import collect_random, data_tensors
-from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET
 from delip_pyro.envs.doors import layout
 from delip_pyro.inference.init.exact_guide import exact_log_likelihoods
 from delip_pyro.inference.init.start import InitConfig, fit_box
-from delip_pyro.inference.loading import load_model_and_guide
 from delip_pyro.posterior import log_marginal_likelihood
+
+from _checkpoints import add_checkpoint_arguments, scored_checkpoints
 
 
 def figures(model, guide, held, pressed, draws: int, points: int, seed: int) -> dict:
@@ -44,19 +44,13 @@ def figures(model, guide, held, pressed, draws: int, points: int, seed: int) -> 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoints", nargs="+", help="PATH:SEED, the seed the checkpoint's data were drawn with")
-    p.add_argument("--episodes", type=int, default=200, help="fresh held-out episodes")
+    add_checkpoint_arguments(p, episodes=200)
     p.add_argument("--draws", type=int, default=2)
     p.add_argument("--points", type=int, default=961, help="grid points of the exact likelihood (241 is coarse for a transition sd of 0.08)")
-    p.add_argument("--layout", default="task")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     env = layout(args.layout)
-    for spec in args.checkpoints:
-        path, seed = spec.rsplit(":", 1)
-        seed = int(seed)
-        model, guide, _ = load_model_and_guide(path)
-        held = collect_random(args.episodes, seed=HELDOUT_SEED_OFFSET + seed, config=env)
+    for path, seed, model, guide, held in scored_checkpoints(args):
         pressed = (held.rewards < -0.5).any(1)
         row = {"checkpoint": path, "seed": seed, "walls": [float(model.transition.low.detach()[0]), float(model.transition.high.detach()[0])]}
         row["before"] = figures(model, guide, held, pressed, args.draws, args.points, seed)

@@ -14,30 +14,24 @@ import time
 import torch
 
 from delip_pyro import __version__
-from delip_pyro.data import collect_random, data_tensors
-from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, exact_state_means
-from delip_pyro.envs.doors import layout
-from delip_pyro.inference.loading import load_model_and_guide
+from delip_pyro.data import data_tensors
+from delip_pyro.diagnostics.quality import exact_state_means
+
+from _checkpoints import add_checkpoint_arguments, scored_checkpoints
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoints", nargs="+", help="PATH:SEED, the seed whose fresh episodes score it")
+    add_checkpoint_arguments(p, episodes=500)
     p.add_argument("--points", type=int, nargs="+", default=[241, 481, 961, 1921])
-    p.add_argument("--episodes", type=int, default=500, help="fresh held-out episodes (the benchmark's 500)")
-    p.add_argument("--layout", default="task")
     args = p.parse_args(argv)
     if min(args.points) < 3:
         p.error(f"--points must be >= 3, got {min(args.points)}")
     torch.set_num_threads(1)
-    env = layout(args.layout)
-    for spec in args.checkpoints:
-        path, seed = spec.rsplit(":", 1)
-        model, guide, _ = load_model_and_guide(path)
-        held = collect_random(args.episodes, seed=HELDOUT_SEED_OFFSET + int(seed), config=env)
+    for path, seed, model, guide, held in scored_checkpoints(args):
         obs, act, rew = data_tensors(held, "cpu", with_rewards=True)
         around = guide.sample_states(obs, act, rew if guide.config.reward_input else None, mean=True)
-        row = {"checkpoint": path, "seed": int(seed), "episodes": args.episodes, "version": __version__}
+        row = {"checkpoint": path, "seed": seed, "episodes": args.episodes, "version": __version__}
         for n in args.points:
             t0 = time.perf_counter()
             ll = exact_state_means(model, obs, act, rew, around=around, n_grid=n)[1]

@@ -15,11 +15,11 @@ import numpy as np
 import torch
 
 from delip_pyro import __version__
-from delip_pyro.data import collect_random, data_tensors
+from delip_pyro.data import data_tensors
 from delip_pyro.diagnostics.alignment import align
-from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, exact_state_means
-from delip_pyro.envs.doors import layout
-from delip_pyro.inference.loading import load_model_and_guide
+from delip_pyro.diagnostics.quality import exact_state_means
+
+from _checkpoints import add_checkpoint_arguments, scored_checkpoints
 
 
 def misplaced(model, guide, held, worst: int, part: float, points: int) -> dict:
@@ -46,20 +46,14 @@ def misplaced(model, guide, held, worst: int, part: float, points: int) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoints", nargs="+", help="PATH:SEED, the seed whose fresh episodes score it")
-    p.add_argument("--episodes", type=int, default=500, help="fresh held-out episodes (the benchmark's 500)")
+    add_checkpoint_arguments(p, episodes=500)
     p.add_argument("--worst", type=int, default=12)
     p.add_argument("--part", type=float, default=2.0, help="units of position at which the two paths count as apart")
     p.add_argument("--points", type=int, default=481, help="grid points of the exact posterior")
-    p.add_argument("--layout", default="task")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    env = layout(args.layout)
-    for spec in args.checkpoints:
-        path, seed = spec.rsplit(":", 1)
-        model, guide, _ = load_model_and_guide(path)
-        held = collect_random(args.episodes, seed=HELDOUT_SEED_OFFSET + int(seed), config=env)
-        print(json.dumps({"checkpoint": path, "seed": int(seed), **misplaced(model, guide, held, args.worst, args.part, args.points),
+    for path, seed, model, guide, held in scored_checkpoints(args):
+        print(json.dumps({"checkpoint": path, "seed": seed, **misplaced(model, guide, held, args.worst, args.part, args.points),
                           "version": __version__}), flush=True)
     return 0
 
