@@ -438,9 +438,10 @@ def test_a_reckoned_guide_scores_its_draws_as_log_prob_does(emission):
     from pyro import poutine
 
     torch.manual_seed(2)
-    _, guide = build(ModelConfig(latent_dim=1), GuideConfig(message_frame="reckoned", emission=emission))
+    model, guide = build(ModelConfig(latent_dim=1), GuideConfig(message_frame="reckoned", emission=emission))
     with torch.no_grad():
-        guide.reckon_moves.copy_(torch.tensor([[-1.0], [1.0], [0.0]]))
+        model.transition.offset.copy_(torch.tensor([[-1.0], [1.0], [0.0]]))
+    assert not hasattr(guide, "reckon_moves")  # it reckons by the model's offsets
     obs, act, rew = torch.rand(3, 9, 3), torch.randint(0, 3, (3, 9)), torch.rand(3, 9)
     tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
     tr.compute_log_prob()

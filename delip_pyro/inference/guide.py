@@ -158,8 +158,10 @@ class DelipGuide(nn.Module):
         n_in = model_config.obs_dim + A + (1 if config.reward_input else 0) + (D if config.message_frame == "reckoned" else 0)
         self.rnn = nn.LSTM(n_in, config.rnn_hidden, batch_first=True, bidirectional=True)
         self.s0 = nn.Parameter(torch.zeros(D))
-        if config.message_frame == "reckoned":
-            self.reckon_moves = nn.Parameter(torch.zeros(A, D))  # w, where the model's move has no offsets to read
+        # w of the reckoned frame: the model's action offsets where its move is linear or bounded, else the guide's own
+        self._reckons_by_model = config.uses_model_move and model_config.transition in ("linear", "bounded")
+        if config.message_frame == "reckoned" and not self._reckons_by_model:
+            self.reckon_moves = nn.Parameter(torch.zeros(A, D))
         self.in_summary = nn.Linear(2 * config.rnn_hidden, H)
         self.in_action = nn.Linear(A + 1, H, bias=False)  # a_{t-1} one-hot, or "none" at t=1
         self.in_state = nn.Linear(D, H, bias=False)  # used by the "full" combiner only
@@ -287,8 +289,10 @@ class DelipGuide(nn.Module):
         them; else the guide's own ``reckon_moves``."""
         if self.config.message_frame != "reckoned":
             return None
-        offsets = getattr(getattr(self._move_model, "transition", None), "offset", None) if self.config.uses_model_move else None
-        steps = (self.reckon_moves if offsets is None else offsets.detach())[actions]
+        if self._reckons_by_model and self._move_model is None:
+            raise RuntimeError("this guide reckons by the model's moves: call bind_model(model) first")
+        w = self._move_model.transition.offset.detach() if self._reckons_by_model else self.reckon_moves
+        steps = w[actions]
         return torch.cumsum(steps, 1) - steps
 
     def _pre_activations(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None) -> torch.Tensor:
