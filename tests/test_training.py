@@ -510,3 +510,69 @@ def test_a_guide_on_the_models_emission_trains_and_reloads(data, tmp_path, emiss
     assert evaluate_elbo(model, guide, tr.heldout_data, seed=3) == evaluate_elbo(tr.model, tr.guide, tr.heldout_data, seed=3)
     old = {k: v for k, v in ck["guide_config"].items() if k not in ("emission", "knot_spacing", "knot_half_width", "knot_window")}
     assert GuideConfig.from_saved(old).emission == "learned"
+
+
+def test_teacher_adds_the_exact_messages_cross_entropy_to_the_guides_gradient_only(data, tmp_path):
+    # --teacher-weight w: the step's gradient is the ELBO's plus w times the cross-entropy of the
+    # guide's messages with the current model's exact grid messages; the model's is the ELBO's alone
+    def grads(weight):
+        pyro.clear_param_store()
+        tr = _trainer(data, tmp_path / f"w{weight}.pt", max_epochs=1, teacher_weight=weight or 0.0, teacher_episodes=20, clamp_epochs=0)
+        tr._refresh_teacher()
+        idx = torch.arange(10)
+        args = (tr.obs[idx], tr.act[idx], idx, torch.tensor(1.0), torch.tensor(1.0), tr.rew[idx])
+        for p in list(tr.model.parameters()) + list(tr.guide.parameters()):
+            p.grad = None
+        torch.manual_seed(0)
+        tr.svi.loss_and_grads(tr._model_fn, tr._guide_fn, *args, n_total=len(tr.act))
+        model_g = [p.grad.clone() for p in tr.model.parameters() if p.grad is not None]
+        guide_g = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in tr.guide.parameters()]
+        return tr, model_g, guide_g
+
+    tr, model_w, guide_w = grads(2.0)
+    _, model_0, guide_0 = grads(None)
+    assert len(model_w) == len(model_0) > 0 and all(torch.allclose(a, b) for a, b in zip(model_w, model_0))
+    extra = torch.autograd.grad(tr.teacher_loss(len(tr.act)), list(tr.guide.parameters()), allow_unused=True)
+    extra = [torch.zeros_like(p) if g is None else g for p, g in zip(tr.guide.parameters(), extra)]
+    assert any(float(g.abs().max()) > 0 for g in extra)
+    assert all(torch.allclose(w, z + 2.0 * e, rtol=1e-4, atol=1e-4) for w, z, e in zip(guide_w, guide_0, extra))
+    # the teacher's episodes are drawn by the seed and the epoch, its batches by the step
+    first = tr.teacher[0].clone()
+    tr._refresh_teacher()
+    assert torch.equal(first, tr.teacher[0]) and len(first) == 20
+    tr.epoch += 1
+    tr._refresh_teacher()
+    assert not torch.equal(first, tr.teacher[0])
+
+
+def test_teacher_trains_the_messages_towards_the_exact_ones_and_says_so(data, tmp_path):
+    def trained(weight):
+        pyro.clear_param_store()
+        tr = _trainer(data, tmp_path / f"t{weight}.pt", max_epochs=25, lr=3e-3, teacher_weight=weight, teacher_episodes=30)
+        tr.run()
+        tr.epoch, tr.step = 99, 1234  # the same teacher episodes and batch for both runs' models
+        tr._refresh_teacher()
+        with torch.no_grad():
+            return tr, float(tr.teacher_loss(len(tr.act)))
+
+    taught, ce_taught = trained(10.0)
+    plain, ce_plain = trained(0.0)
+    assert ce_taught < ce_plain, (ce_taught, ce_plain)
+    assert {h["guide_learns"] for h in taught.history} == {"elbo and exact messages"}
+    assert {h["guide_learns"] for h in plain.history} == {"elbo"}
+    assert "the guide's messages also learn the model's exact messages (weight 10, 30 episodes" in taught.schedule.describe()
+    assert load_checkpoint(tmp_path / "t10.0.pt")["train_config"]["teacher_weight"] == 10.0
+
+
+def test_teacher_is_validated(data, tmp_path):
+    for bad, match in (({"teacher_weight": -1.0}, "teacher_weight must be >= 0"), ({"teacher_episodes": 0}, "teacher_episodes must be >= 1"),
+                       ({"teacher_weight": 1.0, "elbo": "iwae"}, "teacher_weight > 0 needs elbo 'trace'"),
+                       ({"teacher_weight": 1.0, "guide_objective": "sleep"}, "teacher_weight > 0 needs elbo 'trace'"),
+                       ({"teacher_weight": 1.0, "model_states": "exact"}, "model_states 'guide'"),
+                       ({"teacher_weight": 1.0, "mode": "rewards-only"}, "a mode that trains the guide")):
+        with pytest.raises(ValueError, match=match):
+            TrainConfig(**bad)
+    with pytest.raises(TrainingError, match="--teacher-weight needs a 1-D latent"):
+        Trainer(data, tmp_path / "d2.pt", seed=0, model_config=ModelConfig(latent_dim=2), config=TrainConfig(teacher_weight=1.0), progress=False)
+    with pytest.raises(TrainingError, match="the 'residual' combiner"):
+        Trainer(data, tmp_path / "r.pt", seed=0, guide_config=GuideConfig(combiner="residual"), config=TrainConfig(teacher_weight=1.0), progress=False)

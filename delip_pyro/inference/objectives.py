@@ -33,14 +33,15 @@ def elbo_svi(model_fn: Callable, guide_fn: Callable, optim, jit: bool = False, i
     return SVI(model_fn, guide_fn, optim, JitTrace_ELBO() if jit else Trace_ELBO())
 
 
-def wake_sleep_svi(model_fn: Callable, guide_fn: Callable, optim, sleep_loss: Callable, sleep_weight: float = 1.0) -> SVI:
-    """SVI whose step backpropagates the ELBO and ``sleep_weight`` times ``sleep_loss(act, n_total)``,
-    and reports the ELBO's loss. ``guide_fn`` decides whether the ELBO's gradient reaches the guide."""
+def auxiliary_svi(model_fn: Callable, guide_fn: Callable, optim, extra_loss: Callable, weight: float = 1.0) -> SVI:
+    """SVI whose step backpropagates the ELBO and ``weight`` times ``extra_loss(act, n_total)`` (the
+    wake-sleep objective's sleep term, or the exact messages' cross-entropy), and reports the ELBO's
+    loss. ``guide_fn`` decides whether the ELBO's gradient reaches the guide."""
     elbo = Trace_ELBO()
 
     def loss_and_grads(model, guide, obs, act, index, annealing, temper, rew=None, *, n_total):
         elbo_loss = elbo.differentiable_loss(model, guide, obs, act, index, annealing, temper, rew, n_total=n_total)
-        (elbo_loss + sleep_weight * sleep_loss(act, n_total)).backward()
+        (elbo_loss + weight * extra_loss(act, n_total)).backward()
         return elbo_loss.detach()
 
     return SVI(model_fn, guide_fn, optim, loss=elbo.differentiable_loss, loss_and_grads=loss_and_grads)

@@ -29,12 +29,12 @@ from ..errors import TrainingError
 from ..io import run_metadata
 from .guide import GuideConfig
 from .init.grid_em import GridEMConfig
-from .init.exact_guide import exact_log_likelihood, latent_grid
+from .init.exact_guide import GridPosterior, exact_log_likelihood, latent_grid
 from .init.start import InitConfig, InitializationError, initialize_from_grid_em
 from .loading import CHECKPOINT_KIND, build
 from .model import ModelConfig
 from .init.grid_hmm import posterior_cells
-from .objectives import elbo_svi, evaluate_elbo, exact_posterior_svi, ramp, sleep_term, wake_sleep_svi
+from .objectives import auxiliary_svi, elbo_svi, evaluate_elbo, exact_posterior_svi, ramp, sleep_term
 from .reward_states import PathGuide, PathScore, posterior_paths
 
 
@@ -148,6 +148,14 @@ class TrainConfig:
     # "both": their sum, so the ELBO's fit is also pulled to cover every exact path (a guide that
     # commits to a wrong start pays for it in every later step: docs/findings.md#the-transitions-walls)
     exact_guide: Literal["paths", "elbo", "both"] = "paths"
+    # while the ELBO trains model and guide (model_states "guide"), the guide's messages also learn the
+    # current model's exact grid messages, the exact start's forward KL kept up as the model moves:
+    # teacher_weight times their cross-entropy per step beside the ELBO, on teacher_episodes training
+    # episodes drawn anew, and their messages recomputed, at each epoch's start (1-D latents, the
+    # smoother guide). A guide refitted to a trained model placed the robot better than the jointly
+    # trained one (docs/findings.md#the-exact-messages-as-a-teacher); 0: the ELBO alone
+    teacher_weight: float = 0.0
+    teacher_episodes: int = 1000
     # Rewards-Only: where the reward net learns. "posterior": at paths drawn once per episode from the
     # pretrained model's own reward-free posterior (exact on a grid for a 1-D latent, the particle
     # smoother otherwise), reward_paths of them; "guide": at the pretrained guide's states
@@ -188,6 +196,14 @@ class TrainConfig:
             raise ValueError(f"exact_guide must be 'paths', 'elbo' or 'both', got {self.exact_guide!r}")
         if self.exact_guide != "paths" and self.model_states != "exact" and not self.exact_states_epochs:
             raise ValueError(f"exact_guide {self.exact_guide!r} needs model_states 'exact' or exact_states_epochs > 0 (it is how the guide learns in that phase)")
+        if self.teacher_weight < 0:
+            raise ValueError(f"teacher_weight must be >= 0, got {self.teacher_weight}")
+        if self.teacher_episodes < 1:
+            raise ValueError(f"teacher_episodes must be >= 1, got {self.teacher_episodes}")
+        if self.teacher_weight and (self.guide_objective != "elbo" or self.elbo != "trace" or self.model_states != "guide" or self.mode == "rewards-only"):
+            raise ValueError("teacher_weight > 0 needs elbo 'trace', guide_objective 'elbo', model_states 'guide' and a mode "
+                             f"that trains the guide (got elbo {self.elbo!r}, guide_objective {self.guide_objective!r}, "
+                             f"model_states {self.model_states!r}, mode {self.mode!r})")
         if self.reward_states not in ("posterior", "guide"):
             raise ValueError(f"reward_states must be 'posterior' or 'guide', got {self.reward_states!r}")
         if not self.sleep_weight > 0:
@@ -249,6 +265,8 @@ class Schedule:
     exact_states_until: int = 0  # the model's gradient at exact posterior paths (TrainConfig.exact_states_epochs)
     exact_throughout: bool = False  # ... in every epoch (TrainConfig.model_states "exact")
     exact_guide: str = "paths"  # how the guide learns meanwhile (TrainConfig.exact_guide)
+    teacher_weight: float = 0.0  # the exact messages' weight beside the ELBO in the guide's loss (TrainConfig.teacher_weight)
+    teacher_episodes: int = 0  # ... on this many training episodes, drawn anew each epoch
 
     def describe(self) -> str:
         """One line for the training log: which parts train, and which variances are clamped, when."""
@@ -261,6 +279,9 @@ class Schedule:
                   "both": "its ELBO, the model held in that term, and log q of those paths"}[self.exact_guide]
             when = "every epoch" if self.exact_throughout else span(self.exact_states_until)
             optional += f"the model's gradient at exact posterior paths: {when} (the guide learns by {by}); "
+        if self.teacher_weight:
+            optional += (f"the guide's messages also learn the model's exact messages (weight {self.teacher_weight:g}, "
+                         f"{self.teacher_episodes:,} episodes recomputed each epoch): every epoch; ")
         return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; {optional}"
                 f"variances clamped: {span(self.clamp_until)}; transition's variance clamped: {span(self.transition_clamp_until)}; "
                 f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch; lr {self.lr:g}"
@@ -291,6 +312,8 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
         exact_states_until=config.exact_states_epochs,
         exact_throughout=config.model_states == "exact",
         exact_guide=config.exact_guide,
+        teacher_weight=config.teacher_weight,
+        teacher_episodes=config.teacher_episodes,
     )
 
 
@@ -424,6 +447,9 @@ class Trainer:
             raise TrainingError("--elbo jit cannot trace a guide whose move is the model's (--guide-move model); use --elbo trace")
         if (self.config.model_states == "exact" or self.config.exact_states_epochs) and model_config.latent_dim != 1:
             raise TrainingError("--model-states exact and --exact-states-epochs need a 1-D latent (an exact grid posterior)")
+        if self.config.teacher_weight and (model_config.latent_dim != 1 or guide_config.combiner != "smoother"):
+            raise TrainingError(f"--teacher-weight needs a 1-D latent (an exact grid posterior) and the smoother guide (its messages); "
+                                f"got latent dimension {model_config.latent_dim} and the {guide_config.combiner!r} combiner")
         try:
             guide_config = guide_config.resolved(model_config.latent_dim)
         except ValueError as e:
@@ -561,11 +587,13 @@ class Trainer:
             # a guide loss that runs the model (its ELBO) is backpropagated into the guide's parameters only
             params = None if c.exact_guide == "paths" else self._guide_params
             return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, guide_loss, params)
+        if c.teacher_weight:
+            return auxiliary_svi(self._model_fn, self._guide_fn, self.optim, lambda act, n: self.teacher_loss(n), c.teacher_weight)
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
             weight = c.sleep_weight if c.guide_objective == "both" else 1.0
             # sleep_loss is looked up at each step, so a replaced one takes effect
-            return wake_sleep_svi(self._model_fn, guide_fn, self.optim, lambda act, n: self.sleep_loss(act, n), weight)
+            return auxiliary_svi(self._model_fn, guide_fn, self.optim, lambda act, n: self.sleep_loss(act, n), weight)
         return elbo_svi(self._model_fn, self._guide_fn, self.optim, jit=c.elbo == "jit", iwae_particles=c.iwae_particles if c.elbo == "iwae" else 0)
 
     def _exact_phase(self) -> bool:
@@ -627,6 +655,33 @@ class Trainer:
     def _weight_of(self, per_trajectory: torch.Tensor) -> torch.Tensor:
         """``per_trajectory [B]`` times the batch's weights, if any."""
         return per_trajectory if self._batch_weights is None else per_trajectory * self._batch_weights
+
+    def _refresh_teacher(self) -> None:
+        """``teacher_weight``: the current model's exact grid messages on ``teacher_episodes`` training
+        episodes, drawn anew for this epoch (the seed and the epoch decide which, so a resumed run draws
+        the same), as the exact start computes them for this guide."""
+        c, g = self.config, self.guide.config
+        n_all = self.act.shape[0]
+        gen = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        idx = torch.randperm(n_all, generator=gen)[: min(c.teacher_episodes, n_all)].to(self.act.device)
+        rew = self.rew[idx] if self.rew is not None else None
+        posterior = GridPosterior(self.model, self.obs[idx].cpu(), self.act[idx].cpu(), None if rew is None else rew.cpu(),
+                                  points=self.init_config.exact_points, include_step=not g.tilts(False), include_first_step=not g.tilts(True))
+        self.teacher = (idx, posterior)
+
+    def teacher_loss(self, n_total: int) -> torch.Tensor:
+        """The guide's messages' cross-entropy with the teacher's exact messages (draws from them) on a
+        batch of the teacher's episodes, summed over steps and scaled like the ELBO's plate."""
+        idx, posterior = self.teacher
+        B, n_points = min(self.config.batch_size, len(idx)), self.init_config.exact_draws
+        gen = torch.Generator().manual_seed(self.seed * 1_000_003 + 7919 * self.step + 1)
+        b = torch.randint(0, len(idx), (B,), generator=gen)
+        _, points = posterior.draw(b, n_points, gen, paths=False)
+        e = idx[b.to(idx.device)]
+        r = self.rew[e] if self.rew is not None and self.guide.config.reward_input else None
+        weights = torch.full(points.shape, 1.0 / n_points, dtype=self.obs.dtype)
+        ce = self.guide.message_cross_entropy(self.obs[e], self.act[e], r, points.to(self.obs.device), weights.to(self.obs.device))
+        return (n_total / B) * ce.sum()
 
     def _guide_fn_no_grad(self, *args, **kwargs):
         """The guide without gradients: the sleep objective trains it, the ELBO only needs its states."""
@@ -841,6 +896,8 @@ class Trainer:
             self.svi = self._make_svi()
         self._set_clamp(self.epoch)
         self._set_frozen(self.epoch)
+        if c.teacher_weight:
+            self._refresh_teacher()
         ann = torch.tensor(self._annealing(self.epoch), device=self.device)
         temper = torch.tensor(self._temper(self.epoch), device=self.device)
         losses = [self._svi_step(idx, ann, temper) for idx in self.sampler]
@@ -877,7 +934,7 @@ class Trainer:
             # where the model's gradient took its states, and by what the guide learned, this epoch
             "model_states": "exact" if self._svi_exact else ("posterior paths" if self.path_guide is not None else "guide"),
             "guide_learns": ({"paths": "exact paths", "elbo": "elbo", "both": "elbo and exact paths"}[c.exact_guide] if self._svi_exact
-                             else "held" if c.mode == "rewards-only" else c.guide_objective),
+                             else "held" if c.mode == "rewards-only" else "elbo and exact messages" if c.teacher_weight else c.guide_objective),
             "annealing": float(ann),
             "likelihood_scale": float(temper),
             "elapsed_s": round(self.elapsed_s, 2),
