@@ -34,7 +34,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .mixture import MixtureOfDiagNormals
-from .model import ModelConfig, clamped_scale, emission_at
+from .model import LinearTransition, ModelConfig, clamped_scale, emission_at
 from .tilted import TiltedNormal
 
 
@@ -190,8 +190,11 @@ class DelipGuide(nn.Module):
             loc, scale = self._move_model.prior_params()
             return loc.detach().expand_as(s_prev), scale.detach().expand_as(s_prev)
         model = self._move_model
-        held = {name: p.detach() for name, p in model.transition.named_parameters()}
-        loc, log_var = torch.func.functional_call(model.transition, held, (s_prev, prev_action))
+        if isinstance(model.transition, LinearTransition):
+            loc, log_var = model.transition(s_prev, prev_action, held=True)
+        else:
+            held = {name: p.detach() for name, p in model.transition.named_parameters()}
+            loc, log_var = torch.func.functional_call(model.transition, held, (s_prev, prev_action))
         return loc, model.scale_from_log_var(log_var, "transition")
 
     def emission_maps(self) -> tuple[torch.Tensor, ...] | None:

@@ -158,12 +158,15 @@ class LinearTransition(nn.Module):
             self.low = nn.Parameter(torch.full((latent_dim,), -init_bound))
             self.high = nn.Parameter(torch.full((latent_dim,), init_bound))
 
-    def forward(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``s [n, D]``, ``a [n]`` long -> ``(loc [n, D], log_var [n, D])``."""
-        loc = s @ self.A.T + self.offset[a]
+    def forward(self, s: torch.Tensor, a: torch.Tensor, held: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """``s [n, D]``, ``a [n]`` long -> ``(loc [n, D], log_var [n, D])``; ``held``: the parameters
+        read without their gradient (a guide that uses this move)."""
+        A, offset, log_var = (p.detach() if held else p for p in (self.A, self.offset, self.log_var))
+        loc = s @ A.T + offset[a]
         if self.bounded:
-            loc = torch.minimum(torch.maximum(loc, self.low), self.high)
-        return loc, self.log_var[a]
+            low, high = (p.detach() if held else p for p in (self.low, self.high))
+            loc = torch.minimum(torch.maximum(loc, low), high)
+        return loc, log_var[a]
 
 
 class GatedTransition(nn.Module):
