@@ -59,7 +59,7 @@ class TrainConfig:
     # (step_limit). 400 ends joint SVI after the grid-EM start while it still refines the model: about 6
     # epochs of 8,000 episodes, after which the position's R^2 fell with earlier guides
     # (docs/findings.md#does-joint-svi-keep-the-model); with today's, 800 raise the likelihood but widen
-    # the guide's gap on 2 seeds of 5 (docs/findings.md#the-default-at-800-steps).
+    # the guide's gap on 3 seeds of 6 and bend the second layout's seed 1 (docs/findings.md#the-default-at-800-steps).
     # 800 for the Rewards-Only reward fit, which at 400 had not converged and planned 4-11 points worse
     # (docs/findings.md#does-longer-training-change-a-cell). `delip train` drops it when --max-epochs
     # or --time-budget-s is given
