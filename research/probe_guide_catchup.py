@@ -108,7 +108,7 @@ def _refit(model, guide, args, obs, act, rew):
     fresh = DelipGuide(1, config, model.config)
     fresh.bind_model(model)
     m = 2000
-    post = GridPosterior(model, obs[:m], act[:m], rew[:m], include_step=not config.tilts(False), include_first_step=not config.tilts(True))
+    post = GridPosterior.for_guide(model, config, obs[:m], act[:m], rew[:m])
     t0 = time.perf_counter()
     losses = fit_guide_to_posterior(fresh, post, obs[:m], act[:m], rew[:m], args.fit_steps, fit_paths=False, seed=args.seed)
     print(json.dumps({"refit": args.refit, "message_frame": args.message_frame, "fit_loss_first": round(losses[0], 3), "fit_loss_last": round(sum(losses[-50:]) / 50, 3),

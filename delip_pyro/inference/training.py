@@ -662,13 +662,13 @@ class Trainer:
         """``teacher_weight``: the current model's exact grid messages on ``teacher_episodes`` training
         episodes, drawn anew for this epoch (the seed and the epoch decide which, so a resumed run draws
         the same), as the exact start computes them for this guide."""
-        c, g = self.config, self.guide.config
+        c = self.config
         n_all = self.act.shape[0]
         gen = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
         idx = torch.randperm(n_all, generator=gen)[: min(c.teacher_episodes, n_all)].to(self.act.device)
         rew = self.rew[idx] if self.rew is not None else None
-        posterior = GridPosterior(self.model, self.obs[idx].cpu(), self.act[idx].cpu(), None if rew is None else rew.cpu(),
-                                  points=self.init_config.exact_points, include_step=not g.tilts(False), include_first_step=not g.tilts(True))
+        posterior = GridPosterior.for_guide(self.model, self.guide.config, self.obs[idx].cpu(), self.act[idx].cpu(),
+                                            None if rew is None else rew.cpu(), points=self.init_config.exact_points)
         self.teacher = (idx, posterior)
 
     def teacher_loss(self, n_total: int) -> torch.Tensor:

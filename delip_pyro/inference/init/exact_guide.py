@@ -54,6 +54,13 @@ class GridPosterior:
         self.P = P.float()
         self.alpha, self.messages = torch.cat(alphas), torch.cat(messages)
 
+    @classmethod
+    def for_guide(cls, model, guide_config, obs, act, rew, points: int = 241) -> "GridPosterior":
+        """The exact messages a guide of ``guide_config`` learns: where its step holds the model's
+        emission (:meth:`GuideConfig.tilts`), those of the rest of the episode alone."""
+        return cls(model, obs, act, rew, points=points, include_step=not guide_config.tilts(False),
+                   include_first_step=not guide_config.tilts(True))
+
     def draw(self, index: torch.Tensor, n_points: int, generator: torch.Generator,
              paths: bool = True) -> tuple[torch.Tensor | None, torch.Tensor]:
         """For episodes ``index [B]``: paths from the joint posterior ``[B, T, 1]`` (None unless

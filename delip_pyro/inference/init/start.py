@@ -343,9 +343,7 @@ def _start_guide(model, guide, observations, actions, rewards, config: InitConfi
             return fit_guide(model, guide, actions[:n], config.guide_steps, config.batch_size, config.guide_lr,
                              with_rewards=rewards is not None, on_step=on_step)
         rew = rewards[:n] if rewards is not None else None
-        # where a guide's step holds the model's emission, its message learns only what the rest of the episode says
-        posterior = GridPosterior(model, observations[:n], actions[:n], rew, points=config.exact_points,
-                                  include_step=not guide.config.tilts(False), include_first_step=not guide.config.tilts(True))
+        posterior = GridPosterior.for_guide(model, guide.config, observations[:n], actions[:n], rew, points=config.exact_points)
         return fit_guide_to_posterior(guide, posterior, observations[:n], actions[:n], rew, config.guide_steps, config.batch_size,
                                       config.guide_lr, n_points=config.exact_draws, seed=seed, on_step=on_step,
                                       fit_paths=exact_targets(config, guide.config) == "paths+messages")
