@@ -14,7 +14,7 @@ from delip_pyro.inference.init.start import InitConfig
 from delip_pyro.inference.loading import load_model, load_model_and_guide
 from delip_pyro.inference.model import DelipModel, ModelConfig
 from delip_pyro.inference.objectives import evaluate_elbo
-from delip_pyro.inference.training import NonFiniteLossError, TrainConfig, Trainer
+from delip_pyro.inference.training import AUTO_TEACHER_WEIGHT, NonFiniteLossError, TrainConfig, Trainer
 
 SMALL = dict(batch_size=10, checkpoint_every=1, eval_episodes=10, clamp_epochs=1, patience=0)
 RANDOM = InitConfig(method="random")  # these tests are about SVI; the grid-em start has its own (test_initialization)
@@ -28,7 +28,7 @@ def data():
 def _trainer(data, path, move=None, **kw):
     extra = {k: kw.pop(k) for k in list(kw) if k in ("pretrained", "resume", "force")}
     cfg = TrainConfig(**{**SMALL, **kw})
-    guide = GuideConfig(combiner_hidden=16, **({"move": move} if move else {}))
+    guide = GuideConfig(rnn_hidden=10, combiner_hidden=16, **({"move": move} if move else {}))
     return Trainer(data, path, seed=4, model_config=ModelConfig(hidden_dim=32), guide_config=guide, config=cfg, progress=False, init_config=RANDOM, **extra)
 
 
@@ -576,3 +576,23 @@ def test_teacher_is_validated(data, tmp_path):
         Trainer(data, tmp_path / "d2.pt", seed=0, model_config=ModelConfig(latent_dim=2), config=TrainConfig(teacher_weight=1.0), progress=False)
     with pytest.raises(TrainingError, match="the 'residual' combiner"):
         Trainer(data, tmp_path / "r.pt", seed=0, guide_config=GuideConfig(combiner="residual"), config=TrainConfig(teacher_weight=1.0), progress=False)
+
+
+def test_the_default_teacher_is_on_where_it_applies_and_recorded_as_a_number(data, tmp_path):
+    auto = TrainConfig()
+    assert auto.teacher_weight is None
+    assert auto.resolved(1, "smoother").teacher_weight == AUTO_TEACHER_WEIGHT > 0
+    for latent_dim, combiner, config in ((2, "smoother", auto), (1, "residual", auto), (1, "smoother", TrainConfig(mode="rewards-only")),
+                                         (1, "smoother", TrainConfig(guide_objective="both")), (1, "smoother", TrainConfig(model_states="exact")),
+                                         (1, "smoother", TrainConfig(exact_states_epochs=2)), (1, "smoother", TrainConfig(elbo="iwae"))):
+        assert config.resolved(latent_dim, combiner).teacher_weight == 0.0, (latent_dim, combiner, config)
+    assert TrainConfig(teacher_weight=1.5).resolved(2, "residual").teacher_weight == 1.5  # an explicit value is kept (and validated by the Trainer)
+    assert auto.resolved(1, "smoother", saved={"teacher_weight": 0.0}).teacher_weight == 0.0  # a resumed run keeps its own
+    assert auto.resolved(1, "smoother", saved={}).teacher_weight == 0.0  # ... and one saved before the option had none
+    one_d = _trainer(data, tmp_path / "auto1.pt", max_epochs=1)
+    one_d.run()
+    assert load_checkpoint(tmp_path / "auto1.pt")["train_config"]["teacher_weight"] == AUTO_TEACHER_WEIGHT
+    assert {h["guide_learns"] for h in one_d.history} == {"elbo and exact messages"}
+    two_d = Trainer(data, tmp_path / "auto2.pt", seed=0, model_config=ModelConfig(latent_dim=2, hidden_dim=32), config=TrainConfig(**SMALL, max_epochs=1),
+                    progress=False, init_config=RANDOM)
+    assert two_d.config.teacher_weight == 0.0

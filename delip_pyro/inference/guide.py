@@ -1,6 +1,6 @@
 """DELIP's structured amortised guide ``q(s_t | s_{t-1}, a_{t-1}, o, r, a)``: a BiLSTM and a combiner.
 
-A bidirectional LSTM (10 hidden units) reads ``(o_t, r_t, onehot(a_t))`` over the whole episode (its
+A bidirectional LSTM (32 hidden units; the paper's 10) reads ``(o_t, r_t, onehot(a_t))`` over the whole episode (its
 backward half summarises ``t..T`` as in the paper, its forward half ``1..t``);
 at each ``t`` a combiner maps its summary together with ``s_{t-1}`` (a learned ``s_0`` at ``t = 1``)
 and the action ``a_{t-1}`` that led to ``s_t`` to a K-component (4) Gaussian mixture over ``s_t``.
@@ -42,7 +42,9 @@ from .tilted import TiltedNormal
 class GuideConfig:
     """Architecture of the guide (paper: BiLSTM of 10 units, 4-component mixture)."""
 
-    rnn_hidden: int = 10
+    # 32, not the paper's 10: with the exact messages as a teacher it follows the sharper model that
+    # joint SVI now learns (docs/findings.md#the-bilstms-size-and-the-sleep-term)
+    rnn_hidden: int = 32
     combiner_hidden: int = 50
     n_components: int = 4
     reward_input: bool = True  # False for reward-free pretraining (the guide never sees rewards)

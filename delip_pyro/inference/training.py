@@ -155,8 +155,10 @@ class TrainConfig:
     # teacher_weight times their cross-entropy per step beside the ELBO, on teacher_episodes training
     # episodes drawn anew, and their messages recomputed, at each epoch's start (1-D latents, the
     # smoother guide). A guide refitted to a trained model placed the robot better than the jointly
-    # trained one (docs/findings.md#the-exact-messages-as-a-teacher); 0: the ELBO alone
-    teacher_weight: float = 0.0
+    # trained one (docs/findings.md#the-exact-messages-as-a-teacher); 0: the ELBO alone. None ("auto"):
+    # AUTO_TEACHER_WEIGHT where it applies (resolved()), which with the 32-unit BiLSTM kept the guide
+    # with its sharper model (docs/findings.md#the-bilstms-size-and-the-sleep-term), else 0
+    teacher_weight: float | None = None
     teacher_episodes: int = 1000
     # Rewards-Only: where the reward net learns. "posterior": at paths drawn once per episode from the
     # pretrained model's own reward-free posterior (exact on a grid for a 1-D latent, the particle
@@ -198,8 +200,8 @@ class TrainConfig:
             raise ValueError(f"exact_guide must be 'paths', 'elbo' or 'both', got {self.exact_guide!r}")
         if self.exact_guide != "paths" and self.model_states != "exact" and not self.exact_states_epochs:
             raise ValueError(f"exact_guide {self.exact_guide!r} needs model_states 'exact' or exact_states_epochs > 0 (it is how the guide learns in that phase)")
-        if self.teacher_weight < 0:
-            raise ValueError(f"teacher_weight must be >= 0, got {self.teacher_weight}")
+        if self.teacher_weight is not None and self.teacher_weight < 0:
+            raise ValueError(f"teacher_weight must be >= 0 (or None: auto), got {self.teacher_weight}")
         if self.teacher_episodes < 1:
             raise ValueError(f"teacher_episodes must be >= 1, got {self.teacher_episodes}")
         if self.teacher_weight and (self.guide_objective != "elbo" or self.elbo != "trace" or self.model_states != "guide" or self.mode == "rewards-only"):
@@ -232,6 +234,21 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def teacher_applies(self, latent_dim: int, combiner: str) -> bool:
+        """Whether the exact messages can teach this run's guide: a 1-D latent (a grid), the smoother
+        guide (its messages), and the ELBO training the guide at its own states."""
+        return (latent_dim == 1 and combiner == "smoother" and self.elbo == "trace" and self.guide_objective == "elbo"
+                and self.model_states == "guide" and not self.exact_states_epochs and self.mode != "rewards-only")
+
+    def resolved(self, latent_dim: int, combiner: str, saved: dict | None = None) -> "TrainConfig":
+        """This configuration with ``teacher_weight=None`` made concrete: a resumed run's ``saved``
+        value, else AUTO_TEACHER_WEIGHT where :meth:`teacher_applies`, else 0."""
+        if self.teacher_weight is not None:
+            return self
+        if saved is not None:
+            return replace(self, teacher_weight=float(saved.get("teacher_weight") or 0.0))
+        return replace(self, teacher_weight=AUTO_TEACHER_WEIGHT if self.teacher_applies(latent_dim, combiner) else 0.0)
 
     def step_limit(self) -> int:
         """``max_steps`` made concrete: by the mode when None (800 SVI steps for Rewards-Only, 400 otherwise); 0: none."""
@@ -320,6 +337,9 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
 
 
 # what Rewards-Only may change: the rewards (where the goal is and what it and the walls pay)
+# the exact messages' weight when teacher_weight is None and the teacher applies
+# (docs/findings.md#the-bilstms-size-and-the-sleep-term)
+AUTO_TEACHER_WEIGHT = 0.3
 REWARD_FIELDS = ("goal_door", "goal_reward", "wall_penalty", "horizon", "gamma")
 
 
@@ -449,6 +469,8 @@ class Trainer:
             raise TrainingError("--elbo jit cannot trace a guide whose move is the model's (--guide-move model); use --elbo trace")
         if (self.config.model_states == "exact" or self.config.exact_states_epochs) and model_config.latent_dim != 1:
             raise TrainingError("--model-states exact and --exact-states-epochs need a 1-D latent (an exact grid posterior)")
+        self.config = self.config.resolved(model_config.latent_dim, guide_config.combiner,
+                                           saved=None if resumed is None else resumed.get("train_config", {}))
         if self.config.teacher_weight and (model_config.latent_dim != 1 or guide_config.combiner != "smoother"):
             raise TrainingError(f"--teacher-weight needs a 1-D latent (an exact grid posterior) and the smoother guide (its messages); "
                                 f"got latent dimension {model_config.latent_dim} and the {guide_config.combiner!r} combiner")
