@@ -204,7 +204,7 @@ class TrainConfig:
             raise ValueError(f"teacher_weight must be >= 0 (or None: auto), got {self.teacher_weight}")
         if self.teacher_episodes < 1:
             raise ValueError(f"teacher_episodes must be >= 1, got {self.teacher_episodes}")
-        if self.teacher_weight and (self.guide_objective != "elbo" or self.elbo != "trace" or self.model_states != "guide" or self.mode == "rewards-only"):
+        if self.teacher_weight and not self._elbo_trains_the_guide():
             raise ValueError("teacher_weight > 0 needs elbo 'trace', guide_objective 'elbo', model_states 'guide' and a mode "
                              f"that trains the guide (got elbo {self.elbo!r}, guide_objective {self.guide_objective!r}, "
                              f"model_states {self.model_states!r}, mode {self.mode!r})")
@@ -235,11 +235,14 @@ class TrainConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def _elbo_trains_the_guide(self) -> bool:
+        """Whether Trace_ELBO alone trains the guide, at its own states (what the teacher is added to)."""
+        return self.guide_objective == "elbo" and self.elbo == "trace" and self.model_states == "guide" and self.mode != "rewards-only"
+
     def teacher_applies(self, latent_dim: int, combiner: str) -> bool:
         """Whether the exact messages can teach this run's guide: a 1-D latent (a grid), the smoother
-        guide (its messages), and the ELBO training the guide at its own states."""
-        return (latent_dim == 1 and combiner == "smoother" and self.elbo == "trace" and self.guide_objective == "elbo"
-                and self.model_states == "guide" and not self.exact_states_epochs and self.mode != "rewards-only")
+        guide (its messages), and the ELBO training the guide at its own states in every epoch."""
+        return latent_dim == 1 and combiner == "smoother" and self._elbo_trains_the_guide() and not self.exact_states_epochs
 
     def resolved(self, latent_dim: int, combiner: str, saved: dict | None = None) -> "TrainConfig":
         """This configuration with ``teacher_weight=None`` made concrete: a resumed run's ``saved``
@@ -336,10 +339,10 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
     )
 
 
-# what Rewards-Only may change: the rewards (where the goal is and what it and the walls pay)
 # the exact messages' weight when teacher_weight is None and the teacher applies
 # (docs/findings.md#the-bilstms-size-and-the-sleep-term)
 AUTO_TEACHER_WEIGHT = 0.3
+# what Rewards-Only may change: the rewards (where the goal is and what it and the walls pay)
 REWARD_FIELDS = ("goal_door", "goal_reward", "wall_penalty", "horizon", "gamma")
 
 
