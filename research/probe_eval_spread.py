@@ -22,8 +22,8 @@ import torch
 from delip_pyro import __version__
 from delip_pyro.data import collect_random
 from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, DiagnosticConfig, evaluate_model
-from delip_pyro.envs.doors import layout
-from delip_pyro.inference.loading import load_model_and_guide
+
+from _checkpoints import add_checkpoint_arguments, scored_checkpoints
 
 EXTRA_SEED_OFFSET = 2_000_029
 KEYS = ("guide_r2", "elbo_gap", "exact", "doors", "spurious")
@@ -53,25 +53,18 @@ def summarise(rows: list[dict]) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoints", nargs="+", help="PATH:SEED, the seed the checkpoint's data were drawn with")
-    p.add_argument("--sets", type=int, default=5, help="held-out sets, the benchmark's first")
-    p.add_argument("--episodes", type=int, default=500, help="episodes per set")
-    p.add_argument("--layout", default="task")
+    add_checkpoint_arguments(p, episodes=500)
+    p.add_argument("--sets", type=int, default=5, help="held-out sets of --episodes each, the benchmark's first")
     args = p.parse_args(argv)
     if args.sets < 2 or args.episodes < 1:
         p.error(f"--sets must be >= 2 and --episodes >= 1, got {args.sets} and {args.episodes}")
     torch.set_num_threads(1)
-    env = layout(args.layout)
     config = replace(DiagnosticConfig(), iwae_particles=0, guide_draws=0)
-    for spec in args.checkpoints:
-        path, seed = spec.rsplit(":", 1)
-        model, guide, _ = load_model_and_guide(path)
-        rows = []
-        for data_seed in set_seeds(int(seed), args.sets):
-            held = collect_random(args.episodes, seed=data_seed, config=env)
-            with torch.no_grad():
-                rows.append({"data_seed": data_seed, **score(model, guide, held, int(seed), config)})
-        print(json.dumps({"checkpoint": path, "seed": int(seed), "episodes": args.episodes, "sets": rows, "summary": summarise(rows),
+    for path, seed, model, guide, held in scored_checkpoints(args):
+        first, *more = set_seeds(seed, args.sets)
+        sets = [(first, held)] + [(s, collect_random(args.episodes, seed=s, config=held.env_config)) for s in more]
+        rows = [{"data_seed": s, **score(model, guide, data, seed, config)} for s, data in sets]
+        print(json.dumps({"checkpoint": path, "seed": seed, "episodes": args.episodes, "sets": rows, "summary": summarise(rows),
                           "version": __version__}), flush=True)
     return 0
 
