@@ -140,6 +140,44 @@ def aligned_positions(idata: az.InferenceData) -> np.ndarray:
     return s @ coef[:-1] + coef[-1]
 
 
+def band_coverage(idata: az.InferenceData, hdi_prob: float = 0.9) -> dict:
+    """How often the HDI band of the aligned latent path (the one :func:`plot_latent_path` draws)
+    holds the true position: over all steps and per episode, with the band's median width and the
+    posterior mean's median distance from the truth. A calibrated posterior covers about
+    ``hdi_prob`` of the steps."""
+    import arviz as az
+
+    if not 0 < hdi_prob < 1:
+        raise ValueError(f"hdi_prob must be in (0, 1), got {hdi_prob}")
+    pos = aligned_positions(idata)  # [chain, draw, episode, time]
+    band = az.hdi(pos, hdi_prob=hdi_prob)  # [episode, time, 2]
+    truth = idata.constant_data["positions"].values
+    inside = (truth >= band[..., 0]) & (truth <= band[..., 1])
+    return {
+        "hdi_prob": hdi_prob,
+        "coverage": float(inside.mean()),
+        "coverage_per_episode": inside.mean(axis=1).round(3).tolist(),
+        "median_width": float(np.median(band[..., 1] - band[..., 0])),
+        "median_error_of_mean": float(np.median(np.abs(pos.mean(axis=(0, 1)) - truth))),
+    }
+
+
+def predictive_spread(idata: az.InferenceData) -> dict:
+    """Per signal (and the reward): the posterior predictive draws' sd about their mean, and the
+    observed values' sd about that same mean, ``{name: (predicted, observed)}``. A predictive that
+    is neither too wide nor too narrow has the two alike."""
+    pp, od = idata.posterior_predictive, idata.observed_data
+    pairs = [(name, pp["observations"].sel(signal=name).values, od["observations"].sel(signal=name).values)
+             for name in pp["observations"]["signal"].values]
+    if "rewards" in pp:
+        pairs.append(("reward", pp["rewards"].values, od["rewards"].values))
+    out = {}
+    for name, draws, seen in pairs:  # draws [chain, draw, episode, time], seen [episode, time]
+        mean = draws.mean(axis=(0, 1))
+        out[str(name)] = (float(np.sqrt(((draws - mean) ** 2).mean())), float(np.sqrt(((seen - mean) ** 2).mean())))
+    return out
+
+
 @torch.no_grad()
 def log_marginal_likelihood(
     model, guide, data: TrajectoryDataset, episodes=None, n_particles: int = 64, seed: int = 0,

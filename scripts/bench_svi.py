@@ -1,7 +1,7 @@
 """Seconds per SVI step (batch 100, T = 100) and per epoch over 8,000 episodes, Trace vs JitTrace ELBO.
 
     flock /tmp/delip-bench.lock python scripts/bench_svi.py [--steps 20] [--threads 1] [--combiner smoother residual full] [--move model learned] [--emission auto learned model first] [--rnn-hidden 10 32] [--elbo trace jit]
-    flock /tmp/delip-bench.lock python scripts/bench_svi.py --trainer-objective elbo exact-paths exact-elbo [--emission model] [--rnn-hidden 32]
+    flock /tmp/delip-bench.lock python scripts/bench_svi.py --trainer-objective elbo elbo-teacher exact-paths exact-elbo [--emission model] [--rnn-hidden 10 32]
 
 With no options it times the guide ``delip train`` uses (the smoother with the model's move and
 ``emission="auto"``) under Trace_ELBO.
@@ -74,7 +74,8 @@ def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoc
 
 
 TRAINER_OBJECTIVES = {
-    "elbo": {},  # the Trainer's Trace_ELBO step (model and guide by the ELBO)
+    "elbo": {"teacher_weight": 0.0},  # the Trainer's Trace_ELBO step (model and guide by the ELBO alone)
+    "elbo-teacher": {},  # the default: the ELBO with the exact messages as the guide's teacher (auto weight)
     "exact-paths": {"model_states": "exact", "exact_guide": "paths"},
     "exact-elbo": {"model_states": "exact", "exact_guide": "elbo"},
 }
@@ -94,13 +95,22 @@ def bench_trainer(objective: str, data, steps: int, seed: int, move: str, emissi
         tr = Trainer(data, Path(tmp) / "m.pt", seed=seed, guide_config=GuideConfig(move=move, emission=emission, rnn_hidden=rnn_hidden),
                      config=TrainConfig(**TRAINER_OBJECTIVES[objective]), init_config=InitConfig(method="random"), progress=False)
         one = torch.tensor(1.0)
+        refresh_s = 0.0
+        if tr.config.teacher_weight:  # the teacher's messages, recomputed at each epoch's start
+            t0 = time.perf_counter()
+            tr._refresh_teacher()
+            refresh_s = time.perf_counter() - t0
         for _ in range(2):
             tr._svi_step(tr.sampler.sample(), one, one)
         t0 = time.perf_counter()
         for _ in range(steps):
             tr._svi_step(tr.sampler.sample(), one, one)
         per_step = (time.perf_counter() - t0) / steps
-    return {"objective": objective, "move": move, "emission": tr.guide.config.emission, "rnn_hidden": rnn_hidden, "s_per_step": round(per_step, 4)}
+    # the refresh spread over an epoch's steps: what a step costs in training
+    per_epoch_step = per_step + refresh_s / max(1, len(tr.sampler))
+    return {"objective": objective, "move": move, "emission": tr.guide.config.emission, "rnn_hidden": rnn_hidden,
+            "teacher_weight": tr.config.teacher_weight, "s_per_step": round(per_step, 4),
+            "teacher_refresh_s": round(refresh_s, 3), "s_per_step_with_refresh": round(per_epoch_step, 4)}
 
 
 def main(argv=None) -> int:
@@ -113,12 +123,12 @@ def main(argv=None) -> int:
     p.add_argument("--move", nargs="+", default=["model"], choices=["learned", "model"], help="the smoother's move (GuideConfig.move)")
     p.add_argument("--emission", nargs="+", default=["auto"], choices=["auto", "learned", "model", "first"],
                    help="the smoother's emission (GuideConfig.emission; 'model' and 'first' need --move model)")
-    p.add_argument("--rnn-hidden", nargs="+", type=int, default=[10], help="the guide's BiLSTM units (GuideConfig.rnn_hidden)")
+    p.add_argument("--rnn-hidden", nargs="+", type=int, default=[GuideConfig().rnn_hidden], help="the guide's BiLSTM units (GuideConfig.rnn_hidden)")
     p.add_argument("--elbo", nargs="+", default=["trace"], choices=["trace", "jit"], help="'jit' cannot trace the model's move")
     p.add_argument("--no-epoch", action="store_true", help="skip the full-epoch measurement")
     p.add_argument("--trainer-objective", nargs="+", default=[], choices=sorted(TRAINER_OBJECTIVES),
-                   help="time the Trainer's own step instead (the smoother with --move and --emission): the ELBO, or the "
-                        "model's gradient at exact grid-posterior paths with the guide by log q of them or by its ELBO")
+                   help="time the Trainer's own step instead (the smoother with --move and --emission): the ELBO alone, the "
+                        "ELBO with the exact messages as the guide's teacher (the default), or the model's gradient at exact grid-posterior paths with the guide by log q of them or by its ELBO")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     args = p.parse_args(argv)
@@ -141,7 +151,9 @@ def main(argv=None) -> int:
         for objective, move, emission, hidden in itertools.product(args.trainer_objective, args.move, args.emission, args.rnn_hidden):
             r = bench_trainer(objective, data, args.steps, args.seed, move, emission, hidden)
             rows.append(r)
-            print(f"trainer {objective:11s} {move:7s} {r['emission']:7s} {hidden:3d} units {r['s_per_step']:.4f} s/step", flush=True)
+            print(f"trainer {objective:12s} {move:7s} {r['emission']:7s} {hidden:3d} units {r['s_per_step']:.4f} s/step"
+                  + (f" ({r['s_per_step_with_refresh']:.4f} with the teacher's refresh of {r['teacher_refresh_s']:.1f} s an epoch)"
+                     if r["teacher_refresh_s"] else ""), flush=True)
     bare_runs = [] if args.trainer_objective else runs  # the bare SVI's timings, unless the Trainer's were asked for
     for (combiner, move, emission), hidden, elbo in itertools.product(bare_runs, args.rnn_hidden, args.elbo):
         r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed, move, emission, hidden)

@@ -11,12 +11,14 @@ from delip_pyro.inference.guide import GuideConfig
 from delip_pyro.inference.loading import build
 from delip_pyro.inference.model import ModelConfig
 from delip_pyro.posterior import (
+    band_coverage,
     load_inference_data,
     log_marginal_likelihood,
     plot_belief,
     plot_latent_path,
     plot_predicted_signals,
     posterior_inference_data,
+    predictive_spread,
     save_inference_data,
 )
 
@@ -135,3 +137,56 @@ def test_the_posterior_concentrates_on_the_true_position_on_an_easy_trajectory()
     assert s.std((0, 1)).max() < 1.0  # every step of both paths, against the prior's 2.5
     aligned = aligned_positions(idata)  # the same through the diagnostic's affine alignment
     assert np.abs(aligned.mean((0, 1)) - truth).mean() < 1.0
+
+
+def _synthetic_idata(draw_sd: float, observed_sd: float, seed: int = 0):
+    """Posterior draws of a path about a centre that is itself off the truth by N(0, 1), and signals
+    drawn about a mean with sd 0.1 while the observed ones are off it by ``observed_sd``."""
+    import arviz as az
+
+    rng = np.random.default_rng(seed)
+    E, T, S = 40, 30, 400
+    truth = rng.uniform(-10, 10, size=(E, T))
+    centre = truth + rng.normal(size=(E, T))
+    path = centre + draw_sd * rng.normal(size=(1, S, E, T))
+    mean = rng.normal(size=(E, T, 3))
+    return az.from_dict(
+        posterior={"latent_path": path[..., None]},
+        posterior_predictive={"observations": mean + 0.1 * rng.normal(size=(1, S, E, T, 3))},
+        observed_data={"observations": mean + observed_sd * rng.normal(size=(E, T, 3))},
+        constant_data={"positions": truth},
+        coords={"signal": ["left", "right", "door"]},
+        dims={"latent_path": ["episode", "time", "latent"], "observations": ["episode", "time", "signal"],
+              "positions": ["episode", "time"]},
+    )
+
+
+def test_band_coverage_is_nominal_for_a_calibrated_posterior_and_low_for_an_overconfident_one():
+    calibrated = band_coverage(_synthetic_idata(draw_sd=1.0, observed_sd=0.1), hdi_prob=0.9)
+    assert 0.86 < calibrated["coverage"] < 0.94
+    assert len(calibrated["coverage_per_episode"]) == 40
+    assert 3.0 < calibrated["median_width"] < 3.6  # 2 x 1.645 sd
+    overconfident = band_coverage(_synthetic_idata(draw_sd=0.3, observed_sd=0.1), hdi_prob=0.9)
+    assert overconfident["coverage"] < 0.5
+    assert overconfident["median_width"] < 1.2
+    with pytest.raises(ValueError, match="hdi_prob"):
+        band_coverage(_synthetic_idata(1.0, 0.1), hdi_prob=1.5)
+
+
+def test_predictive_spread_matches_when_the_data_are_as_spread_as_the_draws():
+    same = predictive_spread(_synthetic_idata(draw_sd=1.0, observed_sd=0.1))
+    assert set(same) == {"left", "right", "door"}
+    for predicted, observed in same.values():
+        assert predicted == pytest.approx(0.1, rel=0.05) and observed == pytest.approx(0.1, rel=0.1)
+    wide = predictive_spread(_synthetic_idata(draw_sd=1.0, observed_sd=0.2))
+    assert all(observed > 1.8 * predicted for predicted, observed in wide.values())
+
+
+def test_the_posterior_summaries_read_a_guides_inference_data(setup):
+    model, guide, data = setup
+    idata = posterior_inference_data(model, guide, data, n_draws=20, seed=0)
+    cover = band_coverage(idata)
+    assert 0.0 <= cover["coverage"] <= 1.0 and len(cover["coverage_per_episode"]) == data.n_episodes
+    spread = predictive_spread(idata)
+    assert set(spread) == {"left", "right", "door", "reward"}
+    assert all(p > 0 and o > 0 for p, o in spread.values())

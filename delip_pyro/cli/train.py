@@ -13,7 +13,7 @@ from ..inference.guide import GuideConfig
 from ..inference.init.grid_em import GridEMConfig
 from ..inference.init.start import InitConfig
 from ..inference.model import ModelConfig
-from ..inference.training import TrainConfig, Trainer
+from ..inference.training import AUTO_TEACHER_WEIGHT, TrainConfig, Trainer
 from . import CommandError, check_output
 
 # the limits of a run; any of them given on the command line replaces the default step limit
@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     _help(p, "max_steps", "(default when no limit is given: 400, or 800 with --mode rewards-only; 0, none, when --max-epochs or --time-budget-s is)")
     _help(p, "time_budget_s", "(default: 0, none)")
     _help(p, "lr", "(default: by the start: 3e-4 after --init-method grid-em, 3e-3 after random and for --mode rewards-only)")
+    _help(p, "teacher_weight", f"the weight of the model's exact messages as the guide's teacher, beside the ELBO (default: auto, "
+                               f"{AUTO_TEACHER_WEIGHT:g} for a 1-D latent with the smoother guide and the ELBO training it, else 0; "
+                               f"0: the ELBO alone)")
     add_dataclass_arguments(p, ModelConfig, prefix="model", title="generative model")
     add_dataclass_arguments(p, GuideConfig, prefix="guide", title="guide")
     add_dataclass_arguments(p, InitConfig, prefix="init", title="start (random, or from a grid-EM fit)")
