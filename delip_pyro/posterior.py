@@ -99,6 +99,36 @@ def posterior_inference_data(
     return idata
 
 
+@torch.no_grad()
+def exact_inference_data(model, data: TrajectoryDataset, episodes=None, n_draws: int = 100, points: int = 961, seed: int = 0) -> az.InferenceData:
+    """Paths from a 1-D ``model``'s exact grid posterior (forward filtering, backward sampling on
+    ``points`` cells, each draw spread uniformly within its cell) in the layout of
+    :func:`posterior_inference_data`'s ``posterior`` and ``constant_data``: what a perfect guide would
+    draw, so :func:`band_coverage` and :func:`plot_latent_path` tell the guide's limits from the model's."""
+    from .inference.init.exact_guide import latent_grid
+    from .inference.init.grid_hmm import posterior_cells
+
+    if model.latent_dim != 1:
+        raise ValueError(f"the exact posterior needs a 1-D latent, got latent_dim {model.latent_dim}")
+    if n_draws < 1:
+        raise ValueError(f"n_draws must be >= 1, got {n_draws}")
+    idx, obs, act, rew = _tensors(data, episodes)
+    gen = torch.Generator().manual_seed(seed)
+    grid = latent_grid(model, points)
+    cells = posterior_cells(model, grid, obs, act, rew, n_draws, gen)  # [B, n_draws, T]
+    h = float(grid[1] - grid[0])
+    paths = grid[cells] + h * (torch.rand(cells.shape, generator=gen, dtype=grid.dtype) - 0.5)
+    import arviz as az
+
+    return az.from_dict(
+        posterior={"latent_path": paths.transpose(0, 1).numpy()[None, ..., None]},  # [chain, draw, episode, time, latent]
+        constant_data={"positions": data.positions[idx], "actions": data.actions[idx]},
+        coords={"episode": idx, "time": np.arange(act.shape[1]), "latent": [0]},
+        dims={"latent_path": ["episode", "time", "latent"], "positions": ["episode", "time"], "actions": ["episode", "time"]},
+        attrs={"seed": seed, "delip_pyro_version": __version__, "n_draws": n_draws, "source": f"exact grid posterior, {points} points"},
+    )
+
+
 def save_inference_data(idata: az.InferenceData, path: str | os.PathLike, overwrite: bool = False) -> Path:
     """Write ``idata`` as netCDF atomically; refuse to replace an existing file unless asked."""
     path = Path(path)

@@ -12,6 +12,7 @@ from delip_pyro.inference.loading import build
 from delip_pyro.inference.model import ModelConfig
 from delip_pyro.posterior import (
     band_coverage,
+    exact_inference_data,
     load_inference_data,
     log_marginal_likelihood,
     plot_belief,
@@ -190,3 +191,27 @@ def test_the_posterior_summaries_read_a_guides_inference_data(setup):
     spread = predictive_spread(idata)
     assert set(spread) == {"left", "right", "door", "reward"}
     assert all(p > 0 and o > 0 for p, o in spread.values())
+
+
+def test_exact_inference_data_draws_the_models_exact_posterior():
+    """Its paths' mean is the exact smoothed mean (forward-backward), within Monte Carlo error, and
+    the guide's summaries read it."""
+    from delip_pyro.data import data_tensors
+    from delip_pyro.diagnostics.quality import exact_state_means
+
+    torch.manual_seed(0)
+    model, _ = build(ModelConfig(latent_dim=1), GuideConfig())
+    data = collect_random(4, seed=2, n_steps=30)
+    idata = exact_inference_data(model, data, n_draws=400, points=241, seed=1)
+    s = idata.posterior["latent_path"].values  # [1, 400, 4, 30, 1]
+    assert s.shape == (1, 400, 4, 30, 1) and idata.constant_data["positions"].shape == (4, 30)
+    obs, act, rew = data_tensors(data)
+    means, _ = exact_state_means(model, obs, act, rew, torch.as_tensor(s[0].reshape(-1, 1)), n_grid=241)
+    sd = s.std(axis=(0, 1))[..., 0]
+    err = np.abs(s.mean(axis=(0, 1))[..., 0] - means[..., 0].numpy())
+    assert (err < 4 * sd / np.sqrt(400) + 0.05).mean() > 0.97
+    again = exact_inference_data(model, data, n_draws=400, points=241, seed=1)
+    assert np.array_equal(again.posterior["latent_path"].values, s)
+    assert 0.0 <= band_coverage(idata)["coverage"] <= 1.0
+    with pytest.raises(ValueError, match="1-D latent"):
+        exact_inference_data(build(ModelConfig(latent_dim=2), GuideConfig())[0], data)
