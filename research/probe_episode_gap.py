@@ -4,7 +4,9 @@ For each checkpoint, on the held-out episodes ``delip evaluate-model --seed S`` 
 the exact log-likelihood, the IWAE bound and the ELBO (the mean log-weight of the same ``--particles``
 draws) per episode. It prints the gap's mean, its median episode, the share the worst ``--top``
 episodes carry and the gap without them, the episodes that start against a wall, and the worst
-episodes with their start positions. Then the same for the position's error: each episode's mean
+episodes with their start positions and, per step, what each of the model's sites (observations,
+rewards, transition) and the guide's entropy term adds to their ELBO, beside the median episode's
+(where a misplaced draw's cost sits). Then the same for the position's error: each episode's mean
 squared error of the aligned exact posterior mean and of the guide's mean path, and the share of
 the R^2's shortfall the worst episodes carry.
 
@@ -28,7 +30,7 @@ from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, exact_state_mean
 from delip_pyro.envs import DoorsConfig
 from delip_pyro.inference.init.exact_guide import exact_log_likelihoods
 from delip_pyro.inference.loading import load_model_and_guide
-from delip_pyro.posterior import log_marginal_likelihood
+from delip_pyro.posterior import log_marginal_likelihood, repeat_draws
 
 
 def position_errors(model, guide, data: TrajectoryDataset, top: int, tensors: tuple | None = None) -> dict:
@@ -53,6 +55,37 @@ def position_errors(model, guide, data: TrajectoryDataset, top: int, tensors: tu
     return out
 
 
+SITE_GROUPS = {"obs": "observations", "reward": "rewards", "s": "transition"}
+
+
+@torch.no_grad()
+def site_terms(model, guide, obs, act, rew, particles: int, seed: int) -> dict[str, np.ndarray]:
+    """Per episode ``[B]``, the mean over ``particles`` guide draws of each model site group's log
+    density (observations, rewards, the transition with the start) and of ``-log q`` (the guide's
+    entropy term), in nats per step: the ELBO's parts, which sum to it."""
+    from pyro import poutine
+    from pyro.poutine.util import site_is_subsample
+
+    B, T = act.shape
+    args = (repeat_draws(obs, particles), repeat_draws(act, particles), repeat_draws(rew, particles))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        guide_tr = poutine.trace(guide.guide).get_trace(*args, register=False)
+        model_tr = poutine.trace(poutine.replay(model.model, trace=guide_tr)).get_trace(*args, register=False)
+    out = {name: torch.zeros(particles * B, dtype=torch.float64) for name in (*SITE_GROUPS.values(), "entropy")}
+    for tr, is_model in ((model_tr, True), (guide_tr, False)):
+        tr.compute_log_prob()
+        for name, site in tr.nodes.items():
+            if site["type"] != "sample" or site_is_subsample(site):
+                continue
+            lp = site["log_prob"].reshape(particles * B, -1).sum(-1).double()
+            if is_model:
+                out[SITE_GROUPS[name.split("_")[0]]] += lp
+            else:
+                out["entropy"] -= lp
+    return {k: (v.reshape(particles, B).mean(0) / T).numpy() for k, v in out.items()}
+
+
 def episode_gaps(path: str, seed: int, episodes: int, particles: int, top: int, data_path: str | None) -> dict:
     """The per-episode gaps of one checkpoint, summarised (nats per step)."""
     model, guide, ck = load_model_and_guide(path)
@@ -68,6 +101,9 @@ def episode_gaps(path: str, seed: int, episodes: int, particles: int, top: int, 
     iwae, elbo = np.asarray(lml["iwae"]) / T, np.asarray(lml["elbo"]) / T
     gap = exact - elbo
     worst = np.argsort(-gap)[:top]
+    # the worst episodes' sites, by fresh draws (the ELBO above is by the likelihood estimate's own)
+    sites = site_terms(model, guide, obs[worst], act[worst], rew[worst] if rew is not None else None, particles, seed)
+    typical = site_terms(model, guide, obs, act, rew, 1, seed)
     rest = np.setdiff1d(np.arange(len(gap)), worst)
     x0 = data.positions.reshape(len(gap), -1)[:, 0]
     at_wall = np.abs(x0) >= env.x_max - env.step_size
@@ -79,8 +115,10 @@ def episode_gaps(path: str, seed: int, episodes: int, particles: int, top: int, 
         "wall_start_episodes": int(at_wall.sum()),
         "wall_start_gap_mean": float(gap[at_wall].mean()) if at_wall.any() else None,
         "gap_without_wall_starts": float(gap[~at_wall].mean()),
+        "median_episode_sites": {k: float(np.median(v)) for k, v in typical.items()},
         "worst": [{"episode": int(i), "x0": round(float(x0[i]), 2), "gap": round(float(gap[i]), 2),
-                   "iwae_gap": round(float(exact[i] - iwae[i]), 2)} for i in worst],
+                   "iwae_gap": round(float(exact[i] - iwae[i]), 2), "sites": {k: round(float(v[j]), 2) for k, v in sites.items()}}
+                  for j, i in enumerate(worst)],
         "position": position_errors(model, guide, data, top, (obs, act, rew)),
     }
 
