@@ -118,9 +118,11 @@ def test_presets_and_bad_settings():
     assert _delip_train_config(preset("paper"), "rewards-only").reward_redraw_after == TrainConfig().reward_redraw_after == 400
     # DELIP's model, guide and start settings, checked before any cell runs
     from delip_pyro.experiments.methods import delip_configs
+    from delip_pyro.inference.model import ModelConfig
 
     model, guide, start = delip_configs(ExperimentConfig(delip_guide='{"rnn_hidden": 32, "emission": "model"}', delip_start='{"variances": "fit"}'))
-    assert (guide.rnn_hidden, guide.emission, start.variances, start.method, model.reward_min_log_var) == (32, "model", "fit", "grid-em", None)
+    assert (guide.rnn_hidden, guide.emission, start.variances, start.method) == (32, "model", "fit", "grid-em")
+    assert model.reward_min_log_var == ModelConfig().reward_min_log_var
     with pytest.raises(ValueError, match=r"delip_guide: \['rnn'\] are not GuideConfig settings it may set"):
         ExperimentConfig(delip_guide='{"rnn": 32}')
     with pytest.raises(ValueError, match="delip_model must be a JSON object of ModelConfig settings, got '\\[1\\]'"):

@@ -47,7 +47,7 @@ def test_regression_can_put_the_fits_variances_into_the_nets():
     fit.o_var = torch.full((G, 3), 0.01, dtype=torch.float64)
     fit.o_var[:, 2] = torch.where(fit.grid.abs() < 10, 0.04, 0.01)  # the door signal wider in the middle
     fit.r_var = torch.full((G, 3), 1e-6, dtype=torch.float64)  # below the model's bound (-9)
-    model = DelipModel(ModelConfig())
+    model = DelipModel(ModelConfig(reward_min_log_var=None))  # the reward's sd free down to min_log_var
     torch.manual_seed(0)
     regress_maps(model, fit, InitConfig(regress_steps=1500, variances="fit"), seed=0)
     with torch.no_grad():
@@ -182,7 +182,7 @@ def test_a_start_with_the_fits_variances_fits_the_guide_to_that_model(data, tmp_
     assert on["observation"] == 0.0 and on["reward"] == 0.0 and on["transition"] == 1.0
     with torch.no_grad():
         _, r_scale = tr.model.reward_params(torch.zeros(1, 1), torch.tensor([2]))  # "open" mid-corridor: reward 0
-    assert float(r_scale) < 0.1  # the clamp would give 0.22
+    assert 0.0999 < float(r_scale) < 0.15  # the fit's variance at the reward's own bound, sd 0.1; the clamp would give 0.22
     tr.run()  # training then lifts the clamps by its schedule
     assert tr.model.clamp_on.sum() == 0.0
 

@@ -209,6 +209,15 @@ def test_reward_min_log_var_bounds_the_reward_scale_alone():
     assert torch.allclose(model.observation_params(s)[1], torch.full((4, 3), math.exp(-4.5)))  # min_log_var -9
     maps = model.emission_maps(s[:2])
     assert torch.allclose(maps[3], torch.full((3, 2), math.exp(-2.0), dtype=torch.float64))  # what the guide and grid read
+    # by default the reward's sd stops at 0.1, the observations' noise; None gives min_log_var's 0.011
+    default, _ = build(ModelConfig(latent_dim=1), GuideConfig())
+    free, _ = build(ModelConfig(latent_dim=1, reward_min_log_var=None), GuideConfig())
+    for m in (default, free):
+        with torch.no_grad():
+            m.reward[-1].bias[1] = -50.0
+            m.reward[-1].weight[1].zero_()
+    assert torch.allclose(default.reward_params(s, a)[1], torch.full((4,), 0.1), rtol=1e-3)
+    assert torch.allclose(free.reward_params(s, a)[1], torch.full((4,), math.exp(-4.5)))
     legacy = {k: v for k, v in ModelConfig(reward_min_log_var=-4.0).to_dict().items() if k != "reward_min_log_var"}
     assert ModelConfig.from_saved(legacy).reward_min_log_var is None
     with pytest.raises(ValueError, match="reward_min_log_var"):

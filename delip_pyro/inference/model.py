@@ -52,14 +52,13 @@ class ModelConfig:
     clamp_transition: bool = True  # clamp the transition's variance (False: only observation, reward)
     min_log_var: float = -9.0  # always-on numerical bounds, identical in both views
     max_log_var: float = 6.0
-    # the reward's own lower bound on its log-variance (-4.605: sd 0.1, the observations' noise);
-    # None: min_log_var. The task's rewards are deterministic, so a free variance falls to min_log_var
-    # (sd 0.011), where a reward map a few hundredths off decides which half of the world an episode
-    # is in. Bounded at sd 0.1 the guide's gap met 0.5 on 7 seeds of 7 but joint SVI lost doors on 3
-    # of them (1 without), so it is off by default (docs/findings.md#the-rewards-variance). At sd 0.05
-    # (-6.0) with the start's own variances and the emission guide, the gap met 0.5 on most seeds
-    # (docs/findings.md#the-rewards-bound-on-the-starts-own-variances)
-    reward_min_log_var: float | None = None
+    # the reward's own lower bound on its log-variance: -4.605, sd 0.1, the observations' noise; None
+    # (or min_log_var): none. The task's rewards are deterministic, so a free variance falls to
+    # min_log_var (sd 0.011), where one reward a misplaced draw gets wrong costs about 4,000 nats and a
+    # few such episodes decide the one-draw ELBO's gap. With the 32-unit guide and the teacher the
+    # bound keeps every door on the seeds measured and the gap within 0.5 on most; with the former
+    # guide it bent 3 seeds of 7 (docs/findings.md#the-one-draw-gaps-tail, #the-rewards-variance)
+    reward_min_log_var: float | None = -4.605
     init_prior_std: float = 5.0
     # the observation and reward nets read s / net_input_scale: a ReLU net's first-layer kinks start
     # within a few units of 0, so on the latent's scale (positions +-15 at init_prior_std 5) features
