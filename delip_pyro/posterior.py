@@ -253,20 +253,27 @@ def log_marginal_likelihood(
     }
 
 
-def _log_weights(model, guide, obs, act, rew, k: int, use_rewards: bool) -> torch.Tensor:
-    """``log p(o, r, s | a) - log q(s | o, r, a)`` of ``k`` guide draws per episode, ``[k, B]`` float64."""
+def log_weights_by_site(model, guide, obs, act, rew, k: int, use_rewards: bool) -> dict[str, torch.Tensor]:
+    """Each sample site's part of ``log p(o, r, s | a) - log q(s | o, r, a)`` for ``k`` guide draws
+    per episode, ``{name: [k, B]}`` float64: the model's sites by name (``obs``, ``reward``, ``s_t``),
+    the guide's ``-log q`` as ``q:s_t``. They sum to the log weight; the draws use torch's global RNG."""
     B = act.shape[0]
     args = (repeat_draws(obs, k), repeat_draws(act, k), repeat_draws(rew, k))
     guide_tr = poutine.trace(guide.guide).get_trace(*args, register=False)
     model_args = args if use_rewards else args[:2] + (None,)
     model_tr = poutine.trace(poutine.replay(model.model, trace=guide_tr)).get_trace(*model_args, register=False)
-    log_w = torch.zeros(k * B, dtype=torch.float64, device=act.device)
-    for tr, sign in ((model_tr, 1.0), (guide_tr, -1.0)):
+    parts = {}
+    for tr, sign, prefix in ((model_tr, 1.0, ""), (guide_tr, -1.0, "q:")):
         tr.compute_log_prob()
-        for site in tr.nodes.values():
+        for name, site in tr.nodes.items():
             if site["type"] == "sample" and not site_is_subsample(site):
-                log_w += sign * site["log_prob"].reshape(k * B, -1).sum(-1).double()
-    return log_w.reshape(k, B)
+                parts[prefix + name] = sign * site["log_prob"].reshape(k, B, -1).sum(-1).double()
+    return parts
+
+
+def _log_weights(model, guide, obs, act, rew, k: int, use_rewards: bool) -> torch.Tensor:
+    """``log p(o, r, s | a) - log q(s | o, r, a)`` of ``k`` guide draws per episode, ``[k, B]`` float64."""
+    return sum(log_weights_by_site(model, guide, obs, act, rew, k, use_rewards).values())
 
 
 # --- plots -----------------------------------------------------------------------------------

@@ -30,7 +30,7 @@ from delip_pyro.diagnostics.quality import HELDOUT_SEED_OFFSET, exact_state_mean
 from delip_pyro.envs import DoorsConfig
 from delip_pyro.inference.init.exact_guide import exact_log_likelihoods
 from delip_pyro.inference.loading import load_model_and_guide
-from delip_pyro.posterior import log_marginal_likelihood, repeat_draws
+from delip_pyro.posterior import log_marginal_likelihood, log_weights_by_site
 
 
 def position_errors(model, guide, data: TrajectoryDataset, top: int, tensors: tuple | None = None) -> dict:
@@ -55,7 +55,7 @@ def position_errors(model, guide, data: TrajectoryDataset, top: int, tensors: tu
     return out
 
 
-SITE_GROUPS = {"obs": "observations", "reward": "rewards", "s": "transition"}
+SITE_GROUPS = {"obs": "observations", "reward": "rewards", "s": "transition", "q:s": "entropy"}
 
 
 @torch.no_grad()
@@ -63,27 +63,13 @@ def site_terms(model, guide, obs, act, rew, particles: int, seed: int) -> dict[s
     """Per episode ``[B]``, the mean over ``particles`` guide draws of each model site group's log
     density (observations, rewards, the transition with the start) and of ``-log q`` (the guide's
     entropy term), in nats per step: the ELBO's parts, which sum to it."""
-    from pyro import poutine
-    from pyro.poutine.util import site_is_subsample
-
-    B, T = act.shape
-    args = (repeat_draws(obs, particles), repeat_draws(act, particles), repeat_draws(rew, particles))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        guide_tr = poutine.trace(guide.guide).get_trace(*args, register=False)
-        model_tr = poutine.trace(poutine.replay(model.model, trace=guide_tr)).get_trace(*args, register=False)
-    out = {name: torch.zeros(particles * B, dtype=torch.float64) for name in (*SITE_GROUPS.values(), "entropy")}
-    for tr, is_model in ((model_tr, True), (guide_tr, False)):
-        tr.compute_log_prob()
-        for name, site in tr.nodes.items():
-            if site["type"] != "sample" or site_is_subsample(site):
-                continue
-            lp = site["log_prob"].reshape(particles * B, -1).sum(-1).double()
-            if is_model:
-                out[SITE_GROUPS[name.split("_")[0]]] += lp
-            else:
-                out["entropy"] -= lp
-    return {k: (v.reshape(particles, B).mean(0) / T).numpy() for k, v in out.items()}
+        parts = log_weights_by_site(model, guide, obs, act, rew, particles, use_rewards=rew is not None)
+    out = dict.fromkeys(SITE_GROUPS.values(), 0.0)
+    for name, lw in parts.items():
+        out[SITE_GROUPS[name.split("_")[0]]] = out[SITE_GROUPS[name.split("_")[0]]] + lw
+    return {k: (v.mean(0) / act.shape[1]).numpy() for k, v in out.items()}
 
 
 def episode_gaps(path: str, seed: int, episodes: int, particles: int, top: int, data_path: str | None) -> dict:
