@@ -54,6 +54,24 @@ def test_affine_alignment_is_not_shrunk_by_an_unsure_posterior_mean():
     assert 0.7 < al.r2 < 0.85
 
 
+def test_median_alignment_is_not_pulled_in_by_confused_doors():
+    # a posterior that places a quarter of the steps at a door 7 units to either side: least squares
+    # dilutes the slope of position on the latent, so the map reads every door nearer the middle;
+    # the median fit keeps position 10 at latent 10
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-15, 15, size=(60, 50))
+    s = x + rng.normal(0.0, 0.3, size=x.shape)
+    confused = rng.random(x.shape) < 0.25
+    s[confused] += 7.0 * rng.choice([-1.0, 1.0], size=int(confused.sum()))
+    mean, median = align(s[..., None], x, "affine"), align(s[..., None], x, "affine", fit="median")
+    assert abs(mean.to_latent(np.array([10.0]))[0, 0] - 10.0) > 1.0
+    np.testing.assert_allclose(median.to_latent(np.array([-10.0, 0.0, 10.0]))[:, 0], [-10.0, 0.0, 10.0], atol=0.15)
+    np.testing.assert_allclose(median.to_position(median.to_latent(np.array([3.0]))), [3.0], atol=1e-6)
+    assert median.r2 == mean.r2  # R^2 is the least-squares fit's either way
+    with pytest.raises(ValueError, match="alignment fit must be 'mean' or 'median'"):
+        align(s[..., None], x, fit="huber")
+
+
 def test_isotonic_alignment_inverts_a_monotone_latent():
     rng = np.random.default_rng(1)
     pos = rng.uniform(-15, 15, size=(40, 25))
@@ -178,7 +196,10 @@ def test_exact_states_judge_the_model_apart_from_its_guide():
     assert exact["smoother"] is None  # a 1-D latent has its exact answer
     with pytest.raises(ValueError, match="iwae_particles must be an integer >= 0"):
         DiagnosticConfig(iwae_particles=-1)
-    assert evaluate_model(model, guide, held)["alignment"]["states"] == "exact"  # "auto" on a 1-D latent
+    default = evaluate_model(model, guide, held, DiagnosticConfig(iwae_particles=0, guide_draws=0))
+    assert default["alignment"]["states"] == "exact" and default["alignment"]["fit"] == "median"  # "auto" on a 1-D latent
+    with pytest.raises(ValueError, match="alignment_fit must be 'median' or 'mean'"):
+        DiagnosticConfig(alignment_fit="lad")
     obs, act, rew = data_tensors(held)
     with pytest.raises(ValueError, match="exact states need a 1-D latent"):
         exact_state_means(build(ModelConfig(latent_dim=2), GuideConfig())[0], obs, act, rew, around=torch.zeros(1))

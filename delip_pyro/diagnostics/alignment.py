@@ -50,14 +50,38 @@ def _pav(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.array(means), np.array(sizes)
 
 
-def align(states: np.ndarray, positions: np.ndarray, method: str = "affine") -> Alignment:
-    """Fit the monotone latent-position map from ``states [N, T, D]`` and ``positions [N, T]``."""
+def _median_fit(X: np.ndarray, x: np.ndarray, coef: np.ndarray, iters: int = 100) -> np.ndarray:
+    """Least absolute deviations of ``x [M]`` on ``X [M, P]`` by iteratively reweighted least
+    squares from ``coef [P]``: the conditional median, which a minority of gross errors cannot move."""
+    floor = 1e-4 * max(float(x.std()), 1e-12)
+    for _ in range(iters):
+        w = np.sqrt(1.0 / np.maximum(np.abs(x - X @ coef), floor))
+        new, *_ = np.linalg.lstsq(X * w[:, None], x * w, rcond=None)
+        done = np.abs(new - coef).max() < 1e-9 * (1.0 + np.abs(coef).max())
+        coef = new
+        if done:
+            break
+    return coef
+
+
+def align(states: np.ndarray, positions: np.ndarray, method: str = "affine", fit: str = "mean") -> Alignment:
+    """Fit the monotone latent-position map from ``states [N, T, D]`` and ``positions [N, T]``.
+    ``fit``: the affine map's position estimate is the conditional ``"mean"`` of position given the
+    latent (least squares) or its ``"median"`` (least absolute deviations). ``r2`` is the least
+    squares fit's either way."""
+    if fit not in ("mean", "median"):
+        raise ValueError(f"alignment fit must be 'mean' or 'median', got {fit!r}")
     s = states.reshape(-1, states.shape[-1]).astype(np.float64)
     x = positions.reshape(-1).astype(np.float64)
     X = np.concatenate([s, np.ones((len(s), 1))], axis=1)
     coef, *_ = np.linalg.lstsq(X, x, rcond=None)
     resid = x - X @ coef
     r2 = float(1 - resid.var() / x.var()) if x.var() > 0 else 0.0
+    if fit == "median":
+        # a posterior that places some episodes at the wrong one of alike doors errs by a door's
+        # spacing; least squares dilutes the slope by those errors and reads the doors nearer the middle
+        # (docs/findings.md#the-alignments-fit)
+        coef = _median_fit(X, x, coef)
     # the latent of each position: regress the latent on its own position estimate u = coef . [s, 1],
     # not on the true x. A posterior mean is calibrated (E[x | s] = s for the exact one) but shrunk
     # towards the prior where it is unsure, so regressing s on x would underestimate the slope and

@@ -35,6 +35,10 @@ class DiagnosticConfig:
     episodes: int = 500  # fresh held-out random-policy episodes when no --data is given
     grid_step: float = 0.1
     alignment: Literal["affine", "isotonic"] = "affine"
+    # the affine map's position estimate given the latent: its "median" (least absolute deviations)
+    # or its "mean" (least squares); R^2 is the least-squares fit's either way
+    # (docs/findings.md#the-alignments-fit)
+    alignment_fit: Literal["median", "mean"] = "median"
     threshold: float = 0.5  # a predicted signal above this is "on"
     door_tolerance: float = 1.0  # a predicted door's centre must lie this close to a true door
     max_door_width: float = 3.0  # wider "on" regions are blurs, not doors (true width: 2)
@@ -75,6 +79,8 @@ class DiagnosticConfig:
                 problems.append(f"{name} must be an integer >= 0 (0: skip), got {v!r}")
         if not (count(self.exact_points) and self.exact_points >= 3):
             problems.append(f"exact_points must be an integer >= 3, got {self.exact_points!r}")
+        if self.alignment_fit not in ("median", "mean"):
+            problems.append(f"alignment_fit must be 'median' or 'mean', got {self.alignment_fit!r}")
         if not (count(self.smoother_episodes) and self.smoother_episodes >= 1):
             problems.append(f"smoother_episodes must be a positive integer, got {self.smoother_episodes!r}")
         if problems:
@@ -174,7 +180,7 @@ def evaluate_model(
     exact_ll = None
     if use_exact:
         states, exact_ll = exact_state_means(model, obs, act, rew if has_r else None, around=states, n_grid=config.exact_points)
-    al = align(states.cpu().numpy(), data.positions, config.alignment)
+    al = align(states.cpu().numpy(), data.positions, config.alignment, config.alignment_fit)
     elbo = evaluate_elbo(model, guide, data, seed=seed, use_rewards=has_r)
     iwae = elbo_k = None
     if config.iwae_particles > 0:
@@ -214,7 +220,7 @@ def evaluate_model(
         "goal_reward_peak": goal_peak,
         "open_reward_max_elsewhere": goal_elsewhere,
         "wall_penalties_found": bool(r_pred[wall_left, 0].min() < -config.threshold and r_pred[wall_right, 1].min() < -config.threshold),
-        "alignment": {"method": al.method, "states": "exact" if use_exact else "guide", "r2_position_on_latent": al.r2, "slope": al.slope, "intercept": al.intercept,
+        "alignment": {"method": al.method, "fit": config.alignment_fit, "states": "exact" if use_exact else "guide", "r2_position_on_latent": al.r2, "slope": al.slope, "intercept": al.intercept,
                       "guide_r2_position_on_latent": guide_r2,  # on the guide's mean path
                       "guide_posterior_mean_r2": guide_mean_r2,  # on E_q[s_t], config.guide_draws draws (None: skipped)
                       "smoother_r2_position_on_latent": None if smoother is None else smoother["r2_position_on_latent"]},
