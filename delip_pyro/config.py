@@ -19,6 +19,16 @@ def _parse_bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected a boolean (true/false), got {text!r}")
 
 
+def _or_none(parse):
+    """``parse``, or None for the text ``none`` (an optional field's unset value)."""
+
+    def parse_or_none(text: str):
+        return None if text.lower() == "none" else parse(text)
+
+    parse_or_none.__name__ = getattr(parse, "__name__", "value")  # argparse names the type in its errors
+    return parse_or_none
+
+
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, prefix: str = "", title: str | None = None) -> None:
     """Add an option for every field of dataclass ``cls``, defaulting to the field's default.
 
@@ -40,8 +50,10 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, prefix: 
         else:
             default = None
         kwargs: dict[str, Any] = {"dest": dest, "default": default}
+        optional = False
         if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
             non_none = [a for a in args if a is not type(None)]
+            optional = len(non_none) < len(args)
             hint = non_none[0] if len(non_none) == 1 else str
             origin, args = typing.get_origin(hint), typing.get_args(hint)
         if origin in (tuple, list):
@@ -50,6 +62,8 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, prefix: 
             kwargs.update(type=_parse_bool, metavar="BOOL")
         elif typing.get_origin(hint) is typing.Literal:
             kwargs.update(choices=list(typing.get_args(hint)))
+        elif optional and hint in (int, float):
+            kwargs.update(type=_or_none(hint), metavar=hint.__name__.upper() + "|none")
         else:
             kwargs.update(type=hint)
         kwargs["help"] = f"(default: {default})"

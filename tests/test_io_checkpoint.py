@@ -95,6 +95,7 @@ class _Cfg:
     sizes: tuple[int, ...] = (1, 2)
     name: str = "x"
     jit: bool = False
+    floor: float | None = -4.6
 
 
 def test_dataclass_arguments_round_trip():
@@ -106,3 +107,9 @@ def test_dataclass_arguments_round_trip():
     assert cfg == _Cfg(lr=0.01, sizes=(3, 4, 5), jit=True)
     env = dataclass_from_arguments(DoorsConfig, args, prefix="env")
     assert env.doors == (-5.0, 5.0) and env.goal_position == 5.0 and env.motion_noise == 0.1
+    # an optional number takes "none" (its unset value) as well as a number
+    for text, want in (("none", None), ("None", None), ("-9", -9.0)):
+        args = parser.parse_args(["--train-floor", text])
+        assert dataclass_from_arguments(_Cfg, args, prefix="train").floor == want
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--train-floor", "low"])
