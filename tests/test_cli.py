@@ -94,7 +94,7 @@ def test_help_and_info_import_neither_torch_nor_pyro(tmp_path):
 def test_each_command_has_its_options_in_its_own_help():
     r = subprocess.run([sys.executable, "-m", "delip_pyro", "train", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "--max-steps" in r.stdout and "--model-latent-dim" in r.stdout
-    teacher = " ".join(r.stdout.split("--teacher-weight TEACHER_WEIGHT")[-1].split("--teacher-episodes")[0].split())
+    teacher = " ".join(r.stdout.split("--teacher-weight FLOAT|none")[-1].split("--teacher-episodes")[0].split())
     assert "default: auto, 0.3 for a 1-D latent" in teacher and "None" not in teacher
     r = subprocess.run([sys.executable, "-m", "delip_pyro", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "drqn-train" in r.stdout and "--max-steps" not in r.stdout
