@@ -66,10 +66,11 @@ def site_terms(model, guide, obs, act, rew, particles: int, seed: int) -> dict[s
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         parts = log_weights_by_site(model, guide, obs, act, rew, particles, use_rewards=rew is not None)
-    out = dict.fromkeys(SITE_GROUPS.values(), 0.0)
+    B, T = act.shape
+    out = {group: torch.zeros(particles, B, dtype=torch.float64) for group in SITE_GROUPS.values()}  # a group without sites (no rewards) stays 0
     for name, lw in parts.items():
-        out[SITE_GROUPS[name.split("_")[0]]] = out[SITE_GROUPS[name.split("_")[0]]] + lw
-    return {k: (v.mean(0) / act.shape[1]).numpy() for k, v in out.items()}
+        out[SITE_GROUPS[name.split("_")[0]]] += lw
+    return {k: (v.mean(0) / T).numpy() for k, v in out.items()}
 
 
 def episode_gaps(path: str, seed: int, episodes: int, particles: int, top: int, data_path: str | None) -> dict:
