@@ -152,39 +152,44 @@ def load_inference_data(path: str | os.PathLike) -> az.InferenceData:
         raise ValueError(f"{path}: not a readable InferenceData netCDF file: {e}") from None
 
 
-def position_map(idata: az.InferenceData) -> tuple[np.ndarray, float]:
+def position_map(idata: az.InferenceData, fit: str = "median") -> tuple[np.ndarray, float]:
     """Affine map from the latent to the true position, fitted on the posterior mean path.
 
     The latent is identified only up to a transformation; this is the diagnostic's monotone
-    (affine) alignment, used for plots. Returns ``(coef [D + 1], r2)``, ``position ~ [s, 1] @ coef``.
+    (affine) alignment, used for plots. ``fit``: least absolute deviations (``"median"``, the
+    diagnostic's default), which the episodes a posterior places at a look-alike door cannot tilt,
+    or least squares (``"mean"``; docs/findings.md#the-alignments-fit). Returns ``(coef [D + 1], r2)``,
+    ``position ~ [s, 1] @ coef``; ``r2`` is the least-squares fit's either way.
     """
     s = idata.posterior["latent_path"].mean(("chain", "draw")).values  # [episode, time, latent]
-    al = align(s, idata.constant_data["positions"].values, "affine")
+    al = align(s, idata.constant_data["positions"].values, "affine", fit=fit)
     return np.asarray(al.position_coef), al.r2
 
 
-def aligned_positions(idata: az.InferenceData) -> np.ndarray:
-    """Every posterior draw of the latent path mapped to positions, ``[chain, draw, episode, time]``."""
-    coef, _ = position_map(idata)
+def aligned_positions(idata: az.InferenceData, fit: str = "median") -> np.ndarray:
+    """Every posterior draw of the latent path mapped to positions by :func:`position_map`,
+    ``[chain, draw, episode, time]``."""
+    coef, _ = position_map(idata, fit)
     s = idata.posterior["latent_path"].values
     return s @ coef[:-1] + coef[-1]
 
 
-def band_coverage(idata: az.InferenceData, hdi_prob: float = 0.9) -> dict:
+def band_coverage(idata: az.InferenceData, hdi_prob: float = 0.9, fit: str = "median") -> dict:
     """How often the HDI band of the aligned latent path (the one :func:`plot_latent_path` draws)
     holds the true position: over all steps and per episode, with the band's median width and the
     posterior mean's median distance from the truth. A calibrated posterior covers about
-    ``hdi_prob`` of the steps."""
+    ``hdi_prob`` of the steps. ``fit``: :func:`position_map`'s."""
     import arviz as az
 
     if not 0 < hdi_prob < 1:
         raise ValueError(f"hdi_prob must be in (0, 1), got {hdi_prob}")
-    pos = aligned_positions(idata)  # [chain, draw, episode, time]
+    pos = aligned_positions(idata, fit)  # [chain, draw, episode, time]
     band = az.hdi(pos, hdi_prob=hdi_prob)  # [episode, time, 2]
     truth = idata.constant_data["positions"].values
     inside = (truth >= band[..., 0]) & (truth <= band[..., 1])
     return {
         "hdi_prob": hdi_prob,
+        "alignment_fit": fit,
         "coverage": float(inside.mean()),
         "coverage_per_episode": inside.mean(axis=1).round(3).tolist(),
         "median_width": float(np.median(band[..., 1] - band[..., 0])),
@@ -277,19 +282,20 @@ def _log_weights(model, guide, obs, act, rew, k: int, use_rewards: bool) -> torc
 
 
 # --- plots -----------------------------------------------------------------------------------
-def plot_latent_path(idata: az.InferenceData, episode_index: int = 0, hdi_prob: float = 0.9, ax=None):
-    """The posterior over one episode's path (aligned to positions) with an HDI band, vs the truth."""
+def plot_latent_path(idata: az.InferenceData, episode_index: int = 0, hdi_prob: float = 0.9, ax=None, fit: str = "median"):
+    """The posterior over one episode's path (aligned to positions by :func:`position_map`'s ``fit``)
+    with an HDI band, vs the truth."""
     import arviz as az
     import matplotlib.pyplot as plt
 
     ax = ax or plt.subplots(figsize=(9, 3.5))[1]
-    pos = aligned_positions(idata)[:, :, episode_index]  # [chain, draw, time]
+    pos = aligned_positions(idata, fit)[:, :, episode_index]  # [chain, draw, time]
     band = az.hdi(pos, hdi_prob=hdi_prob)  # [time, 2]
     t = idata.posterior["time"].values
     ax.fill_between(t, band[:, 0], band[:, 1], alpha=0.3, label=f"{int(hdi_prob * 100)}% HDI (aligned latent)")
     ax.plot(t, pos.mean(axis=(0, 1)), label="posterior mean")
     ax.plot(t, idata.constant_data["positions"].values[episode_index], "k--", lw=1, label="true position")
-    _, r2 = position_map(idata)
+    _, r2 = position_map(idata, fit)
     ax.set_xlabel("t")
     ax.set_ylabel("position")
     ax.set_title(f"episode {int(idata.posterior['episode'].values[episode_index])}: latent path (affine R² {r2:.2f})")

@@ -174,6 +174,33 @@ def test_band_coverage_is_nominal_for_a_calibrated_posterior_and_low_for_an_over
         band_coverage(_synthetic_idata(1.0, 0.1), hdi_prob=1.5)
 
 
+def test_the_band_is_aligned_by_the_median_fit_so_misplaced_episodes_do_not_tilt_it():
+    """A posterior that puts a quarter of its episodes a door's spacing (7) off, as on a layout of
+    look-alike doors: least squares tilts the map for every episode, the median fit keeps the
+    identity, and the band holds the others' true positions."""
+    import arviz as az
+
+    from delip_pyro.posterior import position_map
+
+    rng = np.random.default_rng(0)
+    E, T, S = 40, 30, 200
+    truth = rng.uniform(-10, 10, size=(E, T))
+    centre = truth + 7.0 * (np.arange(E) % 4 == 0)[:, None] * np.sign(-truth)
+    idata = az.from_dict(posterior={"latent_path": (centre + 0.3 * rng.normal(size=(1, S, E, T)))[..., None]},
+                         constant_data={"positions": truth},
+                         dims={"latent_path": ["episode", "time", "latent"], "positions": ["episode", "time"]})
+    coef, _ = position_map(idata)
+    assert coef == pytest.approx([1.0, 0.0], abs=0.03)
+    assert abs(position_map(idata, fit="mean")[0][0] - 1.0) > 0.1
+    median, mean = band_coverage(idata), band_coverage(idata, fit="mean")
+    assert median["alignment_fit"] == "median" and mean["alignment_fit"] == "mean"
+    placed = np.arange(E) % 4 != 0
+    assert np.mean(np.asarray(median["coverage_per_episode"])[placed]) > 0.85
+    assert median["coverage"] > mean["coverage"] + 0.2
+    with pytest.raises(ValueError, match="alignment fit"):
+        band_coverage(idata, fit="mode")
+
+
 def test_predictive_spread_matches_when_the_data_are_as_spread_as_the_draws():
     same = predictive_spread(_synthetic_idata(draw_sd=1.0, observed_sd=0.1))
     assert set(same) == {"left", "right", "door"}
