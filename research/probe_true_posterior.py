@@ -24,10 +24,9 @@ from delip_pyro.inference.init.grid_hmm import move_matrices, resolvable_scale, 
 
 
 
-def true_posterior_r2(env: DoorsConfig, episodes: int, seed: int, rewards: bool) -> float:
-    """R^2 of the position on the exact posterior mean of ``env``'s own model, fresh episodes."""
-    data = collect_random(episodes, seed=seed, config=env)
-    grid = GridEMConfig(points=241, half_width=env.x_max).grid()
+def task_posterior(data, env: DoorsConfig, rewards: bool, points: int = 241) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(grid [G], p(x_t | the episode) [B, T, G])``: the exact smoothing posterior of ``env``'s own model."""
+    grid = GridEMConfig(points=points, half_width=env.x_max).grid()
     pomdp = DoorsPOMDP(env)
     o_map = torch.as_tensor(pomdp.signal_means(grid.numpy()), dtype=torch.float64)
     r_map = torch.as_tensor(pomdp.reward_table(grid.numpy()), dtype=torch.float64) if rewards else None
@@ -38,6 +37,13 @@ def true_posterior_r2(env: DoorsConfig, episodes: int, seed: int, rewards: bool)
     P = move_matrices(grid, moves, resolvable_scale(grid, env.motion_noise), env.x_max)
     log_p0 = torch.log_softmax(torch.zeros_like(grid), 0)  # starts are uniform along the corridor
     _, gamma = smooth(log_p0, P, emission_log_density(obs, act, rew, o_map, r_map, env.obs_noise), act)
+    return grid, gamma
+
+
+def true_posterior_r2(env: DoorsConfig, episodes: int, seed: int, rewards: bool) -> float:
+    """R^2 of the position on the exact posterior mean of ``env``'s own model, fresh episodes."""
+    data = collect_random(episodes, seed=seed, config=env)
+    grid, gamma = task_posterior(data, env, rewards)
     mean = (gamma @ grid).numpy()
     x = data.positions
     return float(1 - ((x - mean) ** 2).mean() / x.var())
