@@ -7,7 +7,7 @@ whose exact posterior covers less than the task's own model does is overconfiden
 
     python research/probe_band_coverage.py runs/quality/seed0.pt:0 --episodes 100
 
-Measured: docs/findings.md#what-the-notebooks-show.
+Measured: docs/findings.md#how-wide-the-bands-should-be.
 """
 
 from __future__ import annotations
@@ -33,11 +33,16 @@ def task_model_inference_data(held, env, n_draws: int, points: int, seed: int):
     import arviz as az
 
     grid, gamma = task_posterior(held, env, rewards=True, points=points)
-    g, cdf = grid.numpy(), np.cumsum(gamma.numpy(), -1)  # [G], [B, T, G]
+    g, G = grid.numpy(), grid.numel()
+    cdf = np.cumsum(gamma.numpy(), -1).reshape(-1, G)  # [B T, G]
+    rows = np.arange(len(cdf))[:, None]
+    # one sorted array for every step: step i's normalised cdf lies in (i, i + 1]
+    flat = (cdf / cdf[:, -1:] + rows).ravel()
     rng = np.random.default_rng(seed)
-    u = rng.random(cdf.shape[:-1] + (n_draws,)) * cdf[..., -1:]
-    cells = np.minimum(np.stack([np.searchsorted(c, uu) for c, uu in zip(cdf.reshape(-1, len(g)), u.reshape(-1, n_draws))]), len(g) - 1)
-    draws = g[cells].reshape(u.shape) + (g[1] - g[0]) * (rng.random(u.shape) - 0.5)  # [B, T, n_draws]
+    u = rng.random((len(cdf), n_draws)) + rows
+    cells = np.minimum(np.searchsorted(flat, u) - rows * G, G - 1)  # [B T, n_draws]
+    shape = gamma.shape[:-1] + (n_draws,)
+    draws = g[cells].reshape(shape) + (g[1] - g[0]) * (rng.random(shape) - 0.5)  # [B, T, n_draws]
     B, T = held.actions.shape
     return az.from_dict(
         posterior={"latent_path": np.moveaxis(draws, -1, 0)[None, ..., None]},
