@@ -112,6 +112,14 @@ def test_config_rejects_bad_settings_by_name():
         GridEMConfig(landmark_span=1.0)
     with pytest.raises(GridEMError, match="start must be"):
         GridEMConfig(start="middle")
+    with pytest.raises(GridEMError, match="distance_search must be 'agreement' or 'likelihood', got 'best'"):
+        GridEMConfig(distance_search="best")
+    with pytest.raises(GridEMError, match="distance_episodes must be >= 1, got 0"):
+        GridEMConfig(distance_episodes=0)
+    with pytest.raises(GridEMError, match="distance_iters must be >= 1, got 0"):
+        GridEMConfig(distance_iters=0)
+    with pytest.raises(GridEMError, match="distance_tolerance must be >= 0, got -0.1"):
+        GridEMConfig(distance_tolerance=-0.1)
     with pytest.raises(GridEMError, match=r"walls_at \(41\) is past the last iteration \(iters 2\)"):
         GridEMConfig(iters=2)
 
@@ -148,8 +156,8 @@ def test_wall_anchored_maps_place_a_shrunken_world(walls_data):
     full = wall_anchored_maps(obs, act, rew, (-1.0, 1.0, 0.0), grid, obs.reshape(-1, 3).mean(0), rew.mean(), config)[2]
     _, _, distance = wall_anchored_maps(obs, act, rew, (-0.1, 0.1, 0.0), grid, obs.reshape(-1, 3).mean(0), rew.mean(), config)
     assert distance == pytest.approx(0.1 * full)
-    fit = fit_grid_em(obs, act, rew, _log_p0(grid), replace(config, iters=1, walls_at=1, learn_moves=False, smooth_start=0.0, landmarks=(0, 1)),
-                      moves=(-0.1, 0.1, 0.0))
+    fit = fit_grid_em(obs, act, rew, _log_p0(grid), replace(config, iters=1, walls_at=1, learn_moves=False, smooth_start=0.0, landmarks=(0, 1),
+                                                            distance_search="agreement"), moves=(-0.1, 0.1, 0.0))
     assert fit.landmarks == (0, 1) and fit.moves[1] == pytest.approx(30 / full)  # rescaled to put the walls 30 apart
     centres = on_centres(fit.grid.numpy(), fit.o_map[:, 2].numpy())
     assert np.allclose(sorted(centres), [fit.moves[1] * d for d in sorted(walls_data.env_config.doors)], atol=1.5)
@@ -159,7 +167,7 @@ def test_the_rebuild_sets_the_latents_scale_so_the_world_fits_the_grid(walls_dat
     # moves of 1.5 a step would put the walls (30 apart) 45 apart, past the grid's edges at +-20;
     # the rebuild scales them so that the landmarks sit landmark_span of the grid's width apart
     obs, act, rew = _tensors(walls_data)
-    config = GridEMConfig(iters=1, walls_at=1, learn_moves=False, smooth_start=0.0, landmarks=(0, 1))
+    config = GridEMConfig(iters=1, walls_at=1, learn_moves=False, smooth_start=0.0, landmarks=(0, 1), distance_search="agreement")
     fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), config, moves=(-1.5, 1.5, 0.0))
     assert fit.landmark_distance == pytest.approx(0.75 * 40)
     scale = fit.moves[1]
@@ -177,7 +185,7 @@ def test_wall_anchored_maps_need_episodes_that_see_the_walls():
     config = GridEMConfig(landmarks=(0, 1))
     with pytest.raises(GridEMError, match=r"too few steps are placed from both landmarks \(channels \[0, 1\]"):
         wall_anchored_maps(obs, act, rew, (-1.0, 1.0, 0.0), config.grid(), obs.reshape(-1, 3).mean(0), rew.mean(), config)
-    with pytest.raises(GridEMError, match="no landmarks found in the data: no signal is above 0.5 on at least 20 steps.*--grid-landmarks"):
+    with pytest.raises(GridEMError, match="no landmarks found in the data: no signal is above 0.5 on at least 10 steps.*--grid-landmarks"):
         wall_anchored_maps(obs, act, rew, (-1.0, 1.0, 0.0), config.grid(), obs.reshape(-1, 3).mean(0), rew.mean(), GridEMConfig())
 
 
@@ -280,7 +288,7 @@ def test_landmarks_that_cannot_be_placed_leave_the_fit_unanchored(walls_data):
     # frames that must share more steps than the data have: the rebuild cannot set the distance,
     # and EM goes on with its own maps, saying why, where it would have stopped with an error
     obs, act, rew = _tensors(walls_data.subset(slice(0, 100)))
-    config = GridEMConfig(iters=3, walls_at=2, landmarks=(0, 1), min_anchor_overlap=10**9)
+    config = GridEMConfig(iters=3, walls_at=2, landmarks=(0, 1), min_anchor_overlap=10**9, distance_search="agreement")
     with pytest.raises(AnchorError, match="too few steps are placed from both landmarks"):
         wall_anchored_maps(obs, act, rew, (-1.0, 1.0, 0.0), config.grid(), obs.mean((0, 1)), rew.mean(), config)
     lines = []
@@ -292,6 +300,53 @@ def test_landmarks_that_cannot_be_placed_leave_the_fit_unanchored(walls_data):
     with pytest.warns(LandmarkWarning, match="could not be placed"):  # an anchored start falls back to the flat one
         fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), GridEMConfig(iters=1, walls_at=0, start="walls", min_anchor_overlap=10**9))
     assert fit.landmarks is None and np.isfinite(fit.final_ll)
+
+
+def test_the_likelihood_search_finds_the_world_that_few_episodes_hide():
+    # 45 episodes: the frames share few steps, and the agreement search puts the walls too close
+    # (3 doors, the inner two merged at 0); the likelihood search tries a ladder of distances and
+    # finds all four doors, the moves back near one step
+    train, _ = collect_random(50, seed=0).split(0.1, seed=0)
+    obs, act, rew = _tensors(train)
+    grid = GridEMConfig().grid()
+    short = fit_grid_em(obs, act, rew, _log_p0(grid), GridEMConfig(distance_search="agreement"), seed=0)
+    assert len(on_centres(grid.numpy(), short.o_map[:, 2].numpy())) != 4 and short.distance_search is None
+    fit = fit_grid_em(obs, act, rew, _log_p0(grid), GridEMConfig(), seed=0)
+    assert 0.9 <= abs(fit.moves[0]) <= 1.25 and fit.final_ll > short.final_ll
+    centres = np.array(sorted(on_centres(grid.numpy(), fit.o_map[:, 2].numpy())))
+    doors = np.array(sorted(train.env_config.doors))  # -12, -6, 6, 12: the layout, up to the latent's scale
+    assert len(centres) == 4 and np.allclose(centres / centres[-1], doors / doors[-1], atol=0.2)
+    search = fit.distance_search
+    lengths = [d for d, _ in search["tried"]]
+    assert len(lengths) >= 12 and max(lengths) / min(lengths) > 7  # 8-60 steps of the longest move
+    scores = dict(map(tuple, search["tried"]))
+    assert search["agreement"] in scores and search["chosen"] != search["agreement"]
+    assert scores[search["chosen"]] == max(scores.values()) > scores[search["agreement"]] + GridEMConfig().distance_tolerance
+
+
+def test_the_likelihood_search_places_frames_the_agreement_cannot(walls_data):
+    # frames that must share more steps than the data have stop the agreement search, not this one
+    obs, act, rew = _tensors(walls_data.subset(slice(0, 100)))
+    config = GridEMConfig(iters=3, walls_at=2, landmarks=(0, 1), min_anchor_overlap=10**9, distance_iters=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LandmarkWarning)
+        fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), config)
+    assert fit.landmarks == (0, 1) and fit.landmark_distance == pytest.approx(0.75 * 40)
+    assert fit.distance_search["agreement"] is None and len(fit.distance_search["tried"]) == 12  # the ladder alone
+
+
+def test_the_likelihood_search_keeps_the_agreement_within_its_tolerance(walls_data):
+    # 600 episodes: the agreement's distance scores within the tolerance of the ladder's best, and stays
+    obs, act, rew = _tensors(walls_data)
+    config = GridEMConfig(iters=2, walls_at=1, learn_moves=False, smooth_start=0.0, landmarks=(0, 1), distance_iters=1)
+    moves = (-1.0, 1.0, 0.0)
+    fit = fit_grid_em(obs, act, rew, _log_p0(config.grid()), config, moves=moves)
+    search = fit.distance_search
+    scores = dict(map(tuple, search["tried"]))
+    assert 26 <= search["agreement"] <= 31 and scores[search["agreement"]] >= max(scores.values()) - config.distance_tolerance
+    assert search["chosen"] == search["agreement"]
+    strict = fit_grid_em(obs, act, rew, _log_p0(config.grid()), replace(config, distance_tolerance=0.0), moves=moves)
+    assert strict.distance_search["chosen"] == max(strict.distance_search["tried"], key=lambda t: t[1])[0]
 
 
 def test_named_landmarks_override_the_search(walls_data):

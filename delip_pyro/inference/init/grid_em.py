@@ -61,13 +61,27 @@ class GridEMConfig:
     landmarks: tuple[int, ...] | None = None
     landmark_threshold: float = 0.5  # a signal above it is "on"
     landmark_persistence: float = 0.9  # find_landmarks: an action keeps a signal on if P(on next | on, action) >= this
-    landmark_min_steps: int = 20  # find_landmarks: steps a signal must be on to be considered
+    # find_landmarks: steps a signal must be on to be considered; 10 finds both walls in 2-3 more of
+    # 20 datasets of 20-25 episodes than 20 did, and no wrong pair (docs/findings.md#the-landmarks-distance-by-likelihood)
+    landmark_min_steps: int = 10
     anchor_bin: float = 0.5  # resolution of the dead-reckoned frames
     min_anchor_overlap: int = 50  # steps the two landmark frames must share to be placed
     # the rebuild scales the moves so that the landmarks sit this fraction of the grid's width
     # apart: the latent's scale is free, and EM's own can put the world past the grid's edges
     # (docs/findings.md#the-second-layout); 0 keeps EM's scale
     landmark_span: float = 0.75
+    # how the walls_at rebuild sets the landmarks' distance: "agreement", the shift under which the
+    # two frames' signals agree best; "likelihood", each of a ladder of distances (8-60 of the
+    # longest move, and the agreement's) rebuilt and run for distance_iters EM iterations on the
+    # first distance_episodes episodes, keeping the highest log-likelihood. With few episodes the
+    # frames barely overlap and the agreement picks too short a world
+    # (docs/findings.md#the-landmarks-distance-by-likelihood)
+    distance_search: Literal["agreement", "likelihood"] = "likelihood"
+    distance_episodes: int = 200
+    distance_iters: int = 10
+    # the likelihood search keeps the agreement's distance unless another beats it by more than this
+    # (nats per step): on many episodes the two agree within the subset's noise
+    distance_tolerance: float = 0.005
 
     def __post_init__(self) -> None:
         problems = []
@@ -87,6 +101,13 @@ class GridEMConfig:
             problems.append(f"smooth_start must be >= 0, got {self.smooth_start}")
         if self.walls_at > self.iters:
             problems.append(f"walls_at ({self.walls_at}) is past the last iteration (iters {self.iters}): the maps would never be anchored; lower it, or 0 for never")
+        if self.distance_search not in ("agreement", "likelihood"):
+            problems.append(f"distance_search must be 'agreement' or 'likelihood', got {self.distance_search!r}")
+        if not self.distance_tolerance >= 0:
+            problems.append(f"distance_tolerance must be >= 0, got {self.distance_tolerance}")
+        for name in ("distance_episodes", "distance_iters"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.start not in ("flat", "walls"):
             problems.append(f"start must be 'flat' or 'walls', got {self.start!r}")
         if self.landmarks is not None and (len(self.landmarks) != 2 or len(set(self.landmarks)) != 2 or min(self.landmarks) < 0):
@@ -345,15 +366,70 @@ def _landmark_distance(obs, frames, config: GridEMConfig) -> float | None:
     return best_w
 
 
-def _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config: GridEMConfig):
+def _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config: GridEMConfig, distance: float | None = None):
     """The wall-anchored maps with the moves scaled so that the landmarks sit
-    ``config.landmark_span`` of the grid's width apart: ``(o_map, r_map, distance, moves)``."""
-    o_map, r_map, distance = wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config)
+    ``config.landmark_span`` of the grid's width apart: ``(o_map, r_map, distance, moves)``. A given
+    ``distance`` (in units of ``moves``) replaces the search."""
+    o_map, r_map, distance = wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config, distance)
     if config.landmark_span > 0:
         factor = config.landmark_span * float(grid[-1] - grid[0]) / distance
         moves = tuple(m * factor for m in moves)
         o_map, r_map, distance = wall_anchored_maps(obs, act, rew, moves, grid, prior_o, prior_r, config, distance * factor)
     return o_map, r_map, distance, moves
+
+
+def _em_step(o, a, r, o_map, r_map, moves, P, log_p0, grid, priors: tuple, config: GridEMConfig, it: int, n_actions: int):
+    """One Baum-Welch iteration ``it`` (0-based) with the maps' ``priors`` ``(prior_o, prior_r)``:
+    ``(log p per episode [B], o_map, r_map, moves, P)``."""
+    prior_o, prior_r = priors
+    ll, gamma = smooth(log_p0, P, emission_log_density(o, a, r, o_map, r_map, math.exp(0.5 * config.log_var)), a)
+    o_map, r_map = m_step(gamma, o, a, r, prior_o, prior_r, n_actions)
+    if config.learn_moves and it >= config.freeze_moves:
+        # a Gaussian shift's M-step: the mean expected displacement E[s_t+1] - E[s_t] per action
+        step = (gamma @ grid).diff(dim=1)
+        moves = tuple(float(step[a[:, :-1] == k].mean()) if bool((a[:, :-1] == k).any()) else moves[k] for k in range(n_actions))
+        P = move_matrices(grid, moves, resolvable_scale(grid, config.move_scale()), config.clip)
+    width = config.smooth_start * (1 - it / config.smooth_iters) if config.smooth_iters > 0 else 0.0
+    return ll, blur(grid, o_map, width), blur(grid, r_map, width), moves, P
+
+
+def _distance_ladder(moves, config: GridEMConfig, found: float | None) -> list[float]:
+    """The landmark distances the likelihood search tries, in units of ``moves``: 8 to 60 of the
+    longest move, 20 % apart (EM refines the scale after the rebuild), and the agreement search's ``found``."""
+    unit = max(abs(m) for m in moves)
+    ladder = [unit * 8.0 * 1.2**k for k in range(int(math.log(60 / 8) / math.log(1.2)) + 1)]
+    return sorted(set(ladder + ([found] if found is not None else [])))
+
+
+def _likelihood_distance(obs, act, rew, moves, grid, log_p0, config: GridEMConfig, it: int, n_actions: int) -> tuple[float, dict]:
+    """The landmark distance (units of ``moves``) whose rebuild, run on for ``config.distance_iters``
+    EM iterations from iteration ``it`` (at most to the fit's last) on the first
+    ``config.distance_episodes`` episodes, has the highest log-likelihood per step (the agreement
+    search's, if within ``config.distance_tolerance`` of it); and a report: the agreement's distance
+    (None: it found none), each tried ``[distance, log p per step]``, the chosen."""
+    seen = [int(wall.any(1).sum()) for wall in (obs[..., list(config.landmarks)] > config.landmark_threshold).unbind(-1)]
+    if min(seen) == 0:
+        raise AnchorError(f"too few steps are placed from both landmarks (channels {list(config.landmarks)} are seen in "
+                          f"{seen[0]} and {seen[1]} episodes) to set their distance; use more episodes")
+    try:
+        found = wall_anchored_maps(obs, act, None, moves, grid, obs.reshape(-1, obs.shape[-1]).mean(0), None, config)[2]
+    except AnchorError:
+        found = None
+    sub = slice(0, config.distance_episodes)
+    o, a, r = obs[sub], act[sub], None if rew is None else rew[sub]
+    prior_o, prior_r = o.reshape(-1, o.shape[-1]).mean(0), None if r is None else r.mean()
+    tried = []
+    for d in _distance_ladder(moves, config, found):
+        o_map, r_map, _, mv = _rebuild(o, a, r, moves, grid, prior_o, prior_r, config, distance=d)
+        P = move_matrices(grid, mv, resolvable_scale(grid, config.move_scale()), config.clip)
+        for k in range(min(config.distance_iters, config.iters - it)):
+            _, o_map, r_map, mv, P = _em_step(o, a, r, o_map, r_map, mv, P, log_p0, grid, (prior_o, prior_r), config, it + k, n_actions)
+        ll, _ = smooth(log_p0, P, emission_log_density(o, a, r, o_map, r_map, math.exp(0.5 * config.log_var)), a)
+        tried.append([d, float(ll.mean() / a.shape[1])])
+    best = max(tried, key=lambda t: t[1])
+    at_found = next((ll for d, ll in tried if d == found), None)
+    chosen = found if at_found is not None and at_found >= best[1] - config.distance_tolerance else best[0]
+    return chosen, {"agreement": found, "tried": tried, "chosen": chosen}
 
 
 @dataclass
@@ -377,6 +453,10 @@ class GridFit:
     # what an M-step of the variances would set; the fit itself holds every one at config.log_var
     o_var: torch.Tensor | None = None  # [G, K]
     r_var: torch.Tensor | None = None  # [G, A]
+    # the likelihood search (units of the moves before the rebuild): the agreement search's distance,
+    # each candidate's ``[distance, log p per step]`` ("tried") and the chosen; None where the
+    # distance came from the agreement search alone or no rebuild ran
+    distance_search: dict | None = None
 
 
 def fit_grid_em(
@@ -434,28 +514,24 @@ def fit_grid_em(
         r_map = None if rew is None else prior_r + config.init_noise * torch.randn(G, A, generator=gen, dtype=dtype)
     scale = resolvable_scale(grid, config.move_scale())
     P = move_matrices(grid, moves, scale, config.clip)
-    history = []
+    history, distance_report = [], None
     for it in range(config.iters):
         if config.walls_at and it + 1 == config.walls_at:
             try:
-                o_map, r_map, distance, moves = _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config)
+                given = None
+                if config.distance_search == "likelihood":
+                    given, distance_report = _likelihood_distance(obs, act, rew, moves, grid, log_p0, config, it, A)
+                o_map, r_map, distance, moves = _rebuild(obs, act, rew, moves, grid, prior_o, prior_r, config, given)
                 P = move_matrices(grid, moves, scale, config.clip)
                 if log:
-                    log(f"grid EM: maps rebuilt from the landmarks at iteration {it + 1}, {distance:.1f} apart, moves {[round(m, 2) for m in moves]}")
+                    log(f"grid EM: maps rebuilt from the landmarks at iteration {it + 1}, {distance:.1f} apart "
+                        f"(by {config.distance_search}), moves {[round(m, 2) for m in moves]}")
             except AnchorError as e:  # EM goes on with its own maps
                 config, landmark_search = _unanchored(config, landmark_search, e, log)
         sub = episodes_at(it) if episodes_at is not None else slice(None)
         o, a = obs[sub], act[sub]
         r = rew[sub] if rew is not None else None
-        ll, gamma = smooth(log_p0, P, emission_log_density(o, a, r, o_map, r_map, sd), a)
-        o_map, r_map = m_step(gamma, o, a, r, prior_o, prior_r, A)
-        if config.learn_moves and it >= config.freeze_moves:
-            # a Gaussian shift's M-step: the mean expected displacement E[s_t+1] - E[s_t] per action
-            step = (gamma @ grid).diff(dim=1)
-            moves = tuple(float(step[a[:, :-1] == k].mean()) if bool((a[:, :-1] == k).any()) else moves[k] for k in range(A))
-            P = move_matrices(grid, moves, scale, config.clip)
-        width = config.smooth_start * (1 - it / config.smooth_iters) if config.smooth_iters > 0 else 0.0
-        o_map, r_map = blur(grid, o_map, width), blur(grid, r_map, width)
+        ll, o_map, r_map, moves, P = _em_step(o, a, r, o_map, r_map, moves, P, log_p0, grid, (prior_o, prior_r), config, it, A)
         history.append(float(ll.mean() / act.shape[1]))
         if on_iteration:
             on_iteration(it, history[-1], moves)
@@ -464,7 +540,8 @@ def fit_grid_em(
     ll, gamma = smooth(log_p0, P, emission_log_density(obs, act, rew, o_map, r_map, sd), act)
     o_var, r_var = cell_variances(gamma, obs, act, rew, o_map, r_map, A, sd**2) if with_variances else (None, None)
     return GridFit(grid, o_map, r_map, moves, gamma.sum((0, 1)), history, float(ll.mean() / act.shape[1]), distance,
-                   time.perf_counter() - t0, config.landmarks if config.anchored() else None, landmark_search, o_var, r_var)
+                   time.perf_counter() - t0, config.landmarks if config.anchored() else None, landmark_search, o_var, r_var,
+                   distance_report)
 
 
 def _unanchored(config: GridEMConfig, search: dict | None, error: AnchorError, log) -> tuple[GridEMConfig, dict]:

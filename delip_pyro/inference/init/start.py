@@ -311,6 +311,7 @@ def initialize_from_grid_em(
         "landmarks": None if fit.landmarks is None else list(fit.landmarks),  # the signals the maps were anchored on
         "landmark_search": fit.landmark_search,  # given or found (find_landmarks: persistence per signal and action)
         "landmark_distance": fit.landmark_distance,
+        "distance_search": _distance_report(grid_config, fit),
         "grid_log_likelihood_per_step": fit.final_ll,
         "box": box,  # the transition's walls and the likelihood of each tried (init box "fit"); None: the grid's edges
         "doors_along_latent": doors,
@@ -326,6 +327,15 @@ def initialize_from_grid_em(
         log(f"grid-em start: landmarks {report['landmarks']} ({source}), moves {report['moves']}{walls}, doors along the latent {doors}, regression rmse "
             f"{errors['observation_rmse']:.3f}, {report['seconds']}")
     return report
+
+
+def _distance_report(grid_config: GridEMConfig, fit) -> dict:
+    """How the rebuild set the landmarks' distance, for the start's report (units of EM's moves then)."""
+    d = fit.distance_search
+    if d is None:
+        return {"method": grid_config.distance_search}
+    return {"method": "likelihood", "agreement": None if d["agreement"] is None else round(d["agreement"], 3),
+            "chosen": round(d["chosen"], 3), "tried": [[round(w, 3), round(ll, 4)] for w, ll in d["tried"]]}
 
 
 def _start_guide(model, guide, observations, actions, rewards, config: InitConfig, seed: int, progress: bool) -> list[float]:
