@@ -11,7 +11,7 @@ import torch
 from delip_pyro.config import add_dataclass_arguments, dataclass_from_arguments
 from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.diagnostics.regions import on_centres
-from delip_pyro.envs import DoorsPOMDP
+from delip_pyro.envs import DoorsPOMDP, layout
 from delip_pyro.inference.init.grid_em import (
     AnchorError,
     GridEMConfig,
@@ -386,3 +386,21 @@ def test_the_default_fit_finds_the_task_world():
     mirrored = float(fit.grid[fit.o_map[:, 0].argmax()]) > 0  # the moves may come out mirrored (left = +)
     goal = (centres[::-1] if mirrored else centres)[data.env_config.goal_door]
     assert float(fit.r_map[:, 2][(fit.grid - goal).abs().argmin()]) > 0.5
+
+
+@pytest.mark.slow
+def test_the_searchs_tolerance_keeps_a_world_the_ladder_would_compress():
+    # the second layout's first 2,000 of 8,000 episodes (seed 2): a distance 0.7 times the agreement's
+    # scores 0.005 nats per step higher after the ladder's 10 iterations and ends in 3 doors (5 and 10
+    # merged); the default's tolerance keeps the agreement's 4 (2-4 minutes)
+    data = collect_random(8000, seed=2, config=layout("second")).subset(slice(0, 2000))
+    obs, act, rew = _tensors(data)
+    grid = GridEMConfig().grid()
+    doors = {}
+    for tolerance in (0.0, GridEMConfig().distance_tolerance):
+        fit = fit_grid_em(obs, act, rew, _log_p0(grid), GridEMConfig(distance_tolerance=tolerance), seed=2)
+        search = fit.distance_search
+        doors[tolerance] = len(on_centres(grid.numpy(), fit.o_map[:, 2].numpy()))
+        scores = dict(map(tuple, search["tried"]))
+        assert 0.0 < max(scores.values()) - scores[search["agreement"]] < GridEMConfig().distance_tolerance
+    assert doors == {0.0: 3, GridEMConfig().distance_tolerance: 4}

@@ -80,8 +80,9 @@ class GridEMConfig:
     distance_episodes: int = 200
     distance_iters: int = 10
     # the likelihood search keeps the agreement's distance unless another beats it by more than this
-    # (nats per step): on many episodes the two agree within the subset's noise
-    distance_tolerance: float = 0.005
+    # (nats per step): where the agreement was wrong the best beat it by 0.029-0.15, and a compressed
+    # world scored up to 0.0053 above a right one (docs/findings.md#the-searchs-tolerance)
+    distance_tolerance: float = 0.02
 
     def __post_init__(self) -> None:
         problems = []
