@@ -30,10 +30,11 @@ from delip_pyro.inference.model import ModelConfig
 
 
 def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoch: bool, seed: int, move: str = "learned",
-          emission: str = "learned", rnn_hidden: int = 10) -> dict:
+          emission: str = "learned", rnn_hidden: int = 10, n_components: int = 4) -> dict:
     torch.manual_seed(seed)
     pyro.clear_param_store()
-    model, guide = build(ModelConfig(latent_dim=latent_dim), GuideConfig(combiner=combiner, move=move, emission=emission, rnn_hidden=rnn_hidden))
+    model, guide = build(ModelConfig(latent_dim=latent_dim),
+                         GuideConfig(combiner=combiner, move=move, emission=emission, rnn_hidden=rnn_hidden, n_components=n_components))
     model.set_variance_clamp(True)
     guide.set_variance_clamp(True)
     obs, act, rew = data_tensors(data)
@@ -63,7 +64,7 @@ def bench(elbo_name: str, combiner: str, latent_dim: int, data, steps: int, epoc
         for _ in range(steps):
             step()
         per_step = (time.perf_counter() - t0) / steps
-        out = {"elbo": elbo_name, "combiner": combiner, "move": move, "emission": guide.config.emission, "rnn_hidden": rnn_hidden, "latent_dim": latent_dim, "first_step_s": round(first, 3), "s_per_step": round(per_step, 4)}
+        out = {"elbo": elbo_name, "combiner": combiner, "move": move, "emission": guide.config.emission, "rnn_hidden": rnn_hidden, "n_components": n_components, "latent_dim": latent_dim, "first_step_s": round(first, 3), "s_per_step": round(per_step, 4)}
         if epoch:
             t0 = time.perf_counter()
             for _ in range(len(sampler)):
@@ -81,7 +82,7 @@ TRAINER_OBJECTIVES = {
 }
 
 
-def bench_trainer(objective: str, data, steps: int, seed: int, move: str, emission: str, rnn_hidden: int) -> dict:
+def bench_trainer(objective: str, data, steps: int, seed: int, move: str, emission: str, rnn_hidden: int, n_components: int) -> dict:
     """Seconds per SVI step of the Trainer's own objective (``TRAINER_OBJECTIVES``), from a random
     start (the step's cost does not depend on the start, and the grid-EM start takes minutes)."""
     import tempfile
@@ -92,7 +93,7 @@ def bench_trainer(objective: str, data, steps: int, seed: int, move: str, emissi
 
     torch.manual_seed(seed)
     with tempfile.TemporaryDirectory() as tmp:
-        tr = Trainer(data, Path(tmp) / "m.pt", seed=seed, guide_config=GuideConfig(move=move, emission=emission, rnn_hidden=rnn_hidden),
+        tr = Trainer(data, Path(tmp) / "m.pt", seed=seed, guide_config=GuideConfig(move=move, emission=emission, rnn_hidden=rnn_hidden, n_components=n_components),
                      config=TrainConfig(**TRAINER_OBJECTIVES[objective]), init_config=InitConfig(method="random"), progress=False)
         one = torch.tensor(1.0)
         refresh_s = 0.0
@@ -108,7 +109,7 @@ def bench_trainer(objective: str, data, steps: int, seed: int, move: str, emissi
         per_step = (time.perf_counter() - t0) / steps
     # the refresh spread over an epoch's steps: what a step costs in training
     per_epoch_step = per_step + refresh_s / max(1, len(tr.sampler))
-    return {"objective": objective, "move": move, "emission": tr.guide.config.emission, "rnn_hidden": rnn_hidden,
+    return {"objective": objective, "move": move, "emission": tr.guide.config.emission, "rnn_hidden": rnn_hidden, "n_components": n_components,
             "teacher_weight": tr.config.teacher_weight, "s_per_step": round(per_step, 4),
             "teacher_refresh_s": round(refresh_s, 3), "s_per_step_with_refresh": round(per_epoch_step, 4)}
 
@@ -124,6 +125,8 @@ def main(argv=None) -> int:
     p.add_argument("--emission", nargs="+", default=["auto"], choices=["auto", "learned", "model", "first"],
                    help="the smoother's emission (GuideConfig.emission; 'model' and 'first' need --move model)")
     p.add_argument("--rnn-hidden", nargs="+", type=int, default=[GuideConfig().rnn_hidden], help="the guide's BiLSTM units (GuideConfig.rnn_hidden)")
+    p.add_argument("--components", nargs="+", type=int, default=[GuideConfig().n_components],
+                   help="the guide's mixture components (GuideConfig.n_components)")
     p.add_argument("--elbo", nargs="+", default=["trace"], choices=["trace", "jit"], help="'jit' cannot trace the model's move")
     p.add_argument("--no-epoch", action="store_true", help="skip the full-epoch measurement")
     p.add_argument("--trainer-objective", nargs="+", default=[], choices=sorted(TRAINER_OBJECTIVES),
@@ -145,21 +148,24 @@ def main(argv=None) -> int:
             p.error(f"--emission {e} needs --combiner smoother and --move model")
     if min(args.rnn_hidden) < 1:
         p.error(f"--rnn-hidden must be >= 1, got {min(args.rnn_hidden)}")
+    if min(args.components) < 1:
+        p.error(f"--components must be >= 1, got {min(args.components)}")
     if "jit" in args.elbo and any(m == "model" for c, m, _ in runs if c == "smoother"):
         p.error("--elbo jit cannot trace the model's move (--move model); pass --elbo trace with it")
     if args.trainer_objective:
-        for objective, move, emission, hidden in itertools.product(args.trainer_objective, args.move, args.emission, args.rnn_hidden):
-            r = bench_trainer(objective, data, args.steps, args.seed, move, emission, hidden)
+        for objective, move, emission, hidden, k in itertools.product(args.trainer_objective, args.move, args.emission, args.rnn_hidden,
+                                                                      args.components):
+            r = bench_trainer(objective, data, args.steps, args.seed, move, emission, hidden, k)
             rows.append(r)
-            print(f"trainer {objective:12s} {move:7s} {r['emission']:7s} {hidden:3d} units {r['s_per_step']:.4f} s/step"
+            print(f"trainer {objective:12s} {move:7s} {r['emission']:7s} {hidden:3d} units {k} components {r['s_per_step']:.4f} s/step"
                   + (f" ({r['s_per_step_with_refresh']:.4f} with the teacher's refresh of {r['teacher_refresh_s']:.1f} s an epoch)"
                      if r["teacher_refresh_s"] else ""), flush=True)
     bare_runs = [] if args.trainer_objective else runs  # the bare SVI's timings, unless the Trainer's were asked for
-    for (combiner, move, emission), hidden, elbo in itertools.product(bare_runs, args.rnn_hidden, args.elbo):
-        r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed, move, emission, hidden)
+    for (combiner, move, emission), hidden, k, elbo in itertools.product(bare_runs, args.rnn_hidden, args.components, args.elbo):
+        r = bench(elbo, combiner, args.latent_dim, data, args.steps, not args.no_epoch, args.seed, move, emission, hidden, k)
         rows.append(r)
         print(
-            f"{combiner:9s} {move:7s} {r['emission']:7s} {hidden:3d} units {elbo:6s} {r['s_per_step']:.4f} s/step (first step {r['first_step_s']:.2f} s)"
+            f"{combiner:9s} {move:7s} {r['emission']:7s} {hidden:3d} units {k} components {elbo:6s} {r['s_per_step']:.4f} s/step (first step {r['first_step_s']:.2f} s)"
             + (f", {r['s_per_epoch_8000']:.1f} s/epoch ({r['steps_per_epoch']} steps)" if "s_per_epoch_8000" in r else ""),
             flush=True,
         )
