@@ -392,7 +392,7 @@ def test_the_default_fit_finds_the_task_world():
 def test_the_searchs_tolerance_keeps_a_world_the_ladder_would_compress():
     # the second layout's first 2,000 of 8,000 episodes (seed 2): a distance 0.7 times the agreement's
     # scores 0.005 nats per step higher after the ladder's 10 iterations and ends in 3 doors (5 and 10
-    # merged); the default's tolerance keeps the agreement's 4 (2-4 minutes)
+    # merged); the default's tolerance keeps the agreement's 4 (about 4.5 minutes beside other jobs)
     data = collect_random(8000, seed=2, config=layout("second")).subset(slice(0, 2000))
     obs, act, rew = _tensors(data)
     grid = GridEMConfig().grid()
