@@ -459,3 +459,54 @@ def test_a_reckoned_message_is_validated():
         GuideConfig(message_frame="reckoned", combiner="residual")
     with pytest.raises(ValueError, match="message_frame='reckoned' needs the smoother combiner with the mixture message"):
         GuideConfig(message_frame="reckoned", emission="model", message="knots")
+
+
+@pytest.mark.parametrize("emission, frame", [("first", "absolute"), ("learned", "absolute"), ("first", "reckoned")])
+def test_a_first_step_message_of_its_own_scores_its_draws_as_log_prob_does(emission, frame):
+    """start_components: q(s_1)'s message has its own head of that many components; the Pyro guide,
+    log_prob and the teacher's cross-entropy all read it at t = 1 and the steps' head after."""
+    from pyro import poutine
+
+    torch.manual_seed(3)
+    model, guide = build(ModelConfig(latent_dim=1), GuideConfig(start_components=7, emission=emission, message_frame=frame))
+    obs, act, rew = torch.rand(3, 9, 3), torch.randint(0, 3, (3, 9)), torch.rand(3, 9)
+    hid = torch.rand(3, guide.config.combiner_hidden)
+    assert guide.message(hid, start=True)[0].shape == (3, 7) and guide.message(hid)[0].shape == (3, 4)
+    tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
+    tr.compute_log_prob()
+    from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-4)
+    # the start's head moves q(s_1) alone: log_prob changes by the first step's change only
+    states = tr.nodes["_RETURN"]["value"]
+
+    def first_step():
+        pre, c = guide._pre_activations(obs, act, rew), guide.reckoning(act)
+        ev = guide.evidence(guide.emission_maps(), obs, act, rew, 0)
+        d = guide.step_distribution(pre[:, 0], guide.s0.expand(3, -1), start=True, evidence=ev, shift=None if c is None else c[:, 0])
+        return d.log_prob(states[:, 0])
+
+    before, first_before = guide.log_prob(states, obs, act, rew), first_step()
+    with torch.no_grad():
+        guide.out_message_start.bias[:7] += torch.arange(7.0)
+    after, first_after = guide.log_prob(states, obs, act, rew), first_step()
+    assert not torch.allclose(first_before, first_after, atol=1e-3)
+    assert torch.allclose(after - before, first_after - first_before, atol=1e-4)
+    # the teacher's cross-entropy: the first step by the start's head, the rest by the steps'
+    points, weights = torch.linspace(-3, 3, 11), torch.softmax(torch.rand(3, 9, 11), -1)
+    ce = guide.message_cross_entropy(obs, act, rew, points, weights)
+    hid_all = torch.tanh(guide._pre_activations(obs, act, rew))
+    shift = guide.reckoning(act)
+    for t, start in ((0, True), (5, False)):
+        m = guide.message(hid_all[:, t], None if shift is None else shift[:, t], start)
+        expect = -(weights[:, t] * guide.log_message(m, points, normalised=True)).sum(-1)
+        assert torch.allclose(ce[:, t], expect, atol=1e-5)
+
+
+def test_a_first_step_message_of_its_own_is_validated_and_off_by_default():
+    assert not hasattr(DelipGuide(1, GuideConfig()), "out_message_start")
+    with pytest.raises(ValueError, match="start_components must be >= 1"):
+        GuideConfig(start_components=0)
+    with pytest.raises(ValueError, match="start_components needs the smoother combiner with the mixture message"):
+        GuideConfig(start_components=8, combiner="residual")
+    with pytest.raises(ValueError, match="start_components needs the smoother combiner with the mixture message"):
+        GuideConfig(start_components=8, emission="model", message="knots")

@@ -84,6 +84,10 @@ class GuideConfig:
     # number carried back, not a sum the LSTM must form (docs/findings.md#a-dead-reckoned-message)
     message_frame: Literal["absolute", "reckoned"] = "absolute"
     init_start_spread: float = 5.0  # q(s_1)'s initial components sit at -spread..spread (the prior's scale)
+    # the smoother's mixture message at t = 1 from its own head with this many components (None: the
+    # steps' head and n_components): where the episode starts is placed from doors seen much later,
+    # a wider question than each step's (docs/findings.md#the-first-steps-message)
+    start_components: int | None = None
 
     def __post_init__(self) -> None:
         if self.combiner not in ("residual", "full", "smoother"):
@@ -116,6 +120,12 @@ class GuideConfig:
         for name in ("rnn_hidden", "combiner_hidden", "n_components"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.start_components is not None:
+            if self.start_components < 1:
+                raise ValueError(f"start_components must be >= 1 or None, got {self.start_components}")
+            if self.combiner != "smoother" or self.message != "mixture":
+                raise ValueError(f"start_components needs the smoother combiner with the mixture message, "
+                                 f"got combiner {self.combiner!r} and message {self.message!r}")
 
     def resolved(self, latent_dim: int) -> "GuideConfig":
         """This configuration with ``emission="auto"`` made concrete for a ``latent_dim``-D latent;
@@ -263,6 +273,11 @@ class DelipGuide(nn.Module):
         self.out_message = nn.Linear(H, K + 2 * K * D)
         with torch.no_grad():
             self.out_message.bias[K + K * D :] = 4.0  # a vague message: q starts as dead reckoning
+        if config.start_components is not None:
+            Ks = config.start_components
+            self.out_message_start = nn.Linear(H, Ks + 2 * Ks * D)
+            with torch.no_grad():
+                self.out_message_start.bias[Ks + Ks * D :] = 4.0
 
     def set_variance_clamp(self, on: bool) -> None:
         self.clamp_on.fill_(1.0 if on and self.config.clamp_guide else 0.0)
@@ -338,13 +353,17 @@ class DelipGuide(nn.Module):
         """``message="knots"``: the number of coarse knots the log-message is read at."""
         return int(round(2 * self.config.knot_half_width / self.config.message_spacing)) + 1
 
-    def message(self, hid: torch.Tensor, shift: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+    def message(self, hid: torch.Tensor, shift: torch.Tensor | None = None, start: bool = False) -> tuple[torch.Tensor, ...]:
         """Smoother combiner: what the step and the rest of the episode say about ``s_t``, as a
         mixture ``(logits [..., K], means [..., K, D], variances [..., K, D])`` from ``hid [..., H]``,
-        the means offset by ``shift [..., D]`` (:meth:`reckoning`; None: 0);
+        the means offset by ``shift [..., D]`` (:meth:`reckoning`; None: 0); ``start``: ``hid`` is
+        the first step's, read by its own head where ``start_components`` is set;
         ``message="knots"``: ``(log-values [..., M],)`` at the coarse knots."""
         K, D = self.config.n_components, self.latent_dim
-        out = self.out_message(hid)
+        head = self.out_message
+        if start and self.config.start_components is not None:
+            K, head = self.config.start_components, self.out_message_start
+        out = head(hid)
         if self.config.message == "knots":
             return (out,)
         lead = out.shape[:-1]
@@ -354,16 +373,16 @@ class DelipGuide(nn.Module):
         log_v = out[..., K + K * D :].reshape(lead + (K, D)).clamp(self.model_config.min_log_var, self.model_config.max_log_var + 4)
         return out[..., :K], means, torch.exp(log_v)
 
-    def _smoother_parts(self, hid: torch.Tensor, shift: torch.Tensor | None = None) -> tuple[torch.Tensor | None, torch.Tensor | None, tuple]:
+    def _smoother_parts(self, hid: torch.Tensor, shift: torch.Tensor | None = None, start: bool = False) -> tuple[torch.Tensor | None, torch.Tensor | None, tuple]:
         """Smoother combiner, what depends on ``hid [..., H]`` (and the message's ``shift``) alone, every
-        step at once: the move's ``delta [..., D]`` and ``sigma [..., D]`` (None when the move is the
-        model's), and the message."""
+        step at once (``start``: the first step's): the move's ``delta [..., D]`` and ``sigma [..., D]``
+        (None when the move is the model's), and the message."""
         if self.config.uses_model_move:
-            return None, None, self.message(hid, shift)
+            return None, None, self.message(hid, shift, start)
         D = self.latent_dim
         move = self.out_move(hid)
         sigma = clamped_scale(move[..., D:], self.clamp_on, self.model_config, transition=True)
-        return move[..., :D], sigma, self.message(hid, shift)
+        return move[..., :D], sigma, self.message(hid, shift, start)
 
     def _smoother_step(self, hid: torch.Tensor, s_prev: torch.Tensor, start: bool, parts: tuple | None = None,
                        prev_action: torch.Tensor | None = None, evidence: tuple | None = None,
@@ -374,7 +393,7 @@ class DelipGuide(nn.Module):
         exact conditional has this form for a Gaussian message. ``parts``: :meth:`_smoother_parts` of
         ``hid``, if already computed. Where the step holds the model's emission
         (:meth:`GuideConfig.tilts`), the move times the emission and the message on knots (:meth:`_tilted_step`)."""
-        delta, sigma, message = parts if parts is not None else self._smoother_parts(hid, shift)
+        delta, sigma, message = parts if parts is not None else self._smoother_parts(hid, shift, start)
         if self.config.uses_model_move:
             pred, sigma = self._model_move(s_prev, prev_action, start)
             if self.config.tilts(start):
@@ -397,8 +416,18 @@ class DelipGuide(nn.Module):
         message's fit (first coordinate) to a target message given as weighted points, e.g. draws
         from an exact grid smoother's (``points [B, T, S]``) or its whole grid (``points [G]``)."""
         hid = torch.tanh(self._pre_activations(observations, actions, rewards))
-        message = self.message(hid, self.reckoning(actions))
-        return -(weights * self.log_message(message, points.to(message[0].dtype), normalised=True)).sum(-1)
+        shift = self.reckoning(actions)
+        if self.config.start_components is None:
+            message = self.message(hid, shift)
+            return -(weights * self.log_message(message, points.to(message[0].dtype), normalised=True)).sum(-1)
+        # the first step's message has its own head: score it apart and put it in front
+        part = [(slice(0, 1), True), (slice(1, None), False)]
+        log_m = []
+        for ts, start in part:
+            message = self.message(hid[:, ts], None if shift is None else shift[:, ts], start)
+            x = points if points.dim() == 1 else points[:, ts]
+            log_m.append(self.log_message(message, x.to(message[0].dtype), normalised=True))
+        return -(weights * torch.cat(log_m, 1)).sum(-1)
 
     def log_message(self, message: tuple, x: torch.Tensor, normalised: bool = False) -> torch.Tensor:
         """The message's log-value in the first coordinate at the points ``x [..., S]`` (or ``[S]``,
@@ -463,11 +492,13 @@ class DelipGuide(nn.Module):
                     states.append(s)
             elif self.config.combiner == "smoother":  # the heads for every step at once; the loop only multiplies
                 hid = torch.tanh(pre)
-                delta, sigma, message = self._smoother_parts(hid, self.reckoning(actions))
+                shift = self.reckoning(actions)
+                delta, sigma, message = self._smoother_parts(hid, shift)
+                first = None if self.config.start_components is None else self.message(hid[:, 0], None if shift is None else shift[:, 0], start=True)
                 maps = self.emission_maps()
                 for t in pyro.markov(range(T)):
                     move_t = (None, None) if delta is None else (delta[:, t], sigma[:, t])
-                    parts = (*move_t, tuple(x[:, t] for x in message))
+                    parts = (*move_t, first if t == 0 and first is not None else tuple(x[:, t] for x in message))
                     a_prev = actions[:, t - 1] if t > 0 else None
                     ev = self.evidence(maps, observations, actions, rewards, t)
                     with poutine.scale(scale=annealing):
