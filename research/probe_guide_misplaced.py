@@ -21,6 +21,7 @@ from delip_pyro import __version__
 from delip_pyro.data import data_tensors
 from delip_pyro.diagnostics.alignment import align
 from delip_pyro.diagnostics.quality import exact_grid, exact_state_means
+from delip_pyro.envs.doors import OPEN, layout
 from delip_pyro.inference.init.grid_hmm import model_on_grid, smooth
 
 from _checkpoints import add_checkpoint_arguments, scored_checkpoints
@@ -59,9 +60,19 @@ def start_rows(grid, exact, q, order) -> tuple[dict, list[dict]]:
             "tv_over_0_5": round(float((tv > 0.5).mean()), 3)}, rows
 
 
-def misplaced(model, guide, held, worst: int, part: float, points: int, start: bool = False) -> dict:
+def cues(positions: np.ndarray, actions: np.ndarray, rewards: np.ndarray, doors, halfwidth: float) -> dict:
+    """What one episode (``positions [T]``, ``actions [T]``, ``rewards [T]``) can be placed by: the doors
+    it stands in front of, how often it opens at one, and whether it meets the goal or a wall."""
+    at = np.abs(positions[:, None] - np.asarray(doors)[None]) < halfwidth  # [T, doors]
+    return {"doors_visited": [float(d) for d, seen in zip(doors, at.any(0)) if seen],
+            "opens_at_a_door": int(((actions == OPEN) & at.any(1)).sum()),
+            "goal_reward": bool((rewards > 0.5).any()), "pushes_a_wall": bool((rewards < -0.5).any())}
+
+
+def misplaced(model, guide, held, worst: int, part: float, points: int, start: bool = False, env=None) -> dict:
     """The excess of the guide's per-episode squared error over the exact posterior's, and the worst
-    episodes; ``start``: with :func:`start_rows` beside them."""
+    episodes (with their :func:`cues` where the layout ``env`` is given); ``start``: with
+    :func:`start_rows` beside them."""
     obs, act, rew = data_tensors(held, "cpu", with_rewards=True)
     g = guide.sample_states(obs, act, rew if guide.config.reward_input else None, mean=True)
     e, _ = exact_state_means(model, obs, act, rew, around=g, n_grid=points)
@@ -76,7 +87,8 @@ def misplaced(model, guide, held, worst: int, part: float, points: int, start: b
         rows.append({"episode": int(i), "excess": round(float(excess[i]), 1), "start": round(float(x[i, 0]), 1),
                      "first_step_apart": int(off[0]) if off.size else None,
                      "apart_at": {str(t): round(float(d[t]), 1) for t in sorted({0, 10, 50, len(d) - 1}) if t < len(d)},
-                     "pushes_a_wall": bool((held.rewards[i] < -0.5).any())})
+                     **({"pushes_a_wall": bool((held.rewards[i] < -0.5).any())} if env is None else
+                        cues(x[i], held.actions[i], held.rewards[i], env.doors, env.door_halfwidth))})
     out = {"guide_r2": round(ag.r2, 4), "exact_r2": round(ae.r2, 4),
            "worst_10_share": round(float(ranked[:10].sum() / excess.sum()), 2), "worst_25_share": round(float(ranked[:25].sum() / excess.sum()), 2),
            "worst": rows}
@@ -96,7 +108,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     for path, seed, model, guide, held in scored_checkpoints(args):
-        print(json.dumps({"checkpoint": path, "seed": seed, **misplaced(model, guide, held, args.worst, args.part, args.points, args.start),
+        print(json.dumps({"checkpoint": path, "seed": seed, **misplaced(model, guide, held, args.worst, args.part, args.points, args.start, layout(args.layout)),
                           "version": __version__}), flush=True)
     return 0
 

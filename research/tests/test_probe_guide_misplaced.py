@@ -9,9 +9,10 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from probe_guide_misplaced import _modes, misplaced, start_posteriors, start_rows  # noqa: E402
+from probe_guide_misplaced import _modes, cues, misplaced, start_posteriors, start_rows  # noqa: E402
 
 from delip_pyro.data import collect_random, data_tensors  # noqa: E402
+from delip_pyro.envs.doors import DoorsConfig  # noqa: E402
 from delip_pyro.inference.guide import GuideConfig  # noqa: E402
 from delip_pyro.inference.loading import build  # noqa: E402
 from delip_pyro.inference.model import ModelConfig  # noqa: E402
@@ -29,8 +30,18 @@ def test_the_first_steps_posteriors_are_distributions_on_the_grid():
     grid, exact, q = start_posteriors(model, guide, obs, act, rew, around, points=101)
     assert grid.shape == (101,) and exact.shape == q.shape == (5, 101)
     assert np.allclose(exact.sum(-1), 1, atol=1e-6) and np.allclose(q.sum(-1), 1, atol=1e-6)
-    out = misplaced(model, guide, data, worst=2, part=2.0, points=101, start=True)
+    out = misplaced(model, guide, data, worst=2, part=2.0, points=101, start=True, env=DoorsConfig())
     assert 0 <= out["start_all"]["tv_median"] <= 1 and len(out["start_worst"]) == 2
+    assert {"doors_visited", "opens_at_a_door", "goal_reward", "pushes_a_wall"} <= set(out["worst"][0])
+
+
+def test_an_episodes_cues_are_the_doors_it_stands_at_and_what_it_meets():
+    """A walk from 4 to 7 that opens at door 6 and is paid: one door visited, one opening there."""
+    x = np.array([4.0, 5.0, 6.0, 6.0, 7.0])
+    a = np.array([1, 1, 2, 1, 1])
+    r = np.array([0.0, 0.0, 1.0, 0.0, 0.0])
+    got = cues(x, a, r, DoorsConfig().doors, 1.0)
+    assert got == {"doors_visited": [6.0], "opens_at_a_door": 1, "goal_reward": True, "pushes_a_wall": False}
 
 
 def test_total_variation_and_modes_on_known_distributions():
