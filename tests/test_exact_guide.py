@@ -510,3 +510,33 @@ def test_a_first_step_message_of_its_own_is_validated_and_off_by_default():
         GuideConfig(start_components=8, combiner="residual")
     with pytest.raises(ValueError, match="start_components needs the smoother combiner with the mixture message"):
         GuideConfig(start_components=8, emission="model", message="knots")
+
+
+def test_the_likelihood_input_is_where_the_models_maps_place_each_step():
+    """likelihood_input P: a [B, T, P] profile in [-1, 0] with its top at 0. With the task's own model,
+    an opening at a door that earns nothing is evidence against the goal's door (6) and not against
+    the other doors; the guide traces with the input."""
+    data = collect_random(200, seed=0, n_steps=30)
+    model, guide = build(ModelConfig(latent_dim=1, hidden_dim=32), GuideConfig(likelihood_input=97))
+    fit_reference_model(model, data)
+    points = torch.linspace(-guide.config.knot_half_width, guide.config.knot_half_width, 97)
+    obs, act, rew = torch.tensor([[[0.0, 0.0, 1.0]]]), torch.tensor([[2]]), torch.zeros(1, 1)  # at a door, open, unpaid
+    prof = guide.likelihood_profile(obs, act, rew)[0, 0]
+    assert prof.shape == (97,) and float(prof.max()) == 0.0 and float(prof.min()) >= -1
+    at = {d: float(prof[torch.argmin((points - d).abs())]) for d in (-12.0, -6.0, 6.0, 12.0, 0.0)}
+    assert at[6.0] < -0.5 and at[0.0] < -0.5 and min(at[-12.0], at[-6.0], at[12.0]) > -0.2
+    assert guide.rnn.input_size == 3 + 3 + 1 + 97
+    obs, act, rew = data_tensors(collect_random(2, seed=1, n_steps=6))
+    states = guide.sample_states(obs, act, rew, mean=True)
+    assert states.shape == (2, 6, 1) and torch.isfinite(states).all()
+
+
+def test_the_likelihood_input_is_validated_and_off_by_default():
+    assert DelipGuide(1, GuideConfig()).rnn.input_size == 3 + 3 + 1
+    with pytest.raises(ValueError, match="likelihood_input must be 0"):
+        GuideConfig(likelihood_input=1)
+    with pytest.raises(ValueError, match="likelihood_input needs a 1-D latent"):
+        DelipGuide(2, GuideConfig(likelihood_input=9), ModelConfig(latent_dim=2))
+    unbound = DelipGuide(1, GuideConfig(likelihood_input=9, emission="learned", move="learned"))
+    with pytest.raises(RuntimeError, match="call bind_model"):
+        unbound.likelihood_profile(torch.rand(1, 2, 3), torch.zeros(1, 2, dtype=torch.long), torch.zeros(1, 2))

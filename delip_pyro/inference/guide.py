@@ -88,6 +88,11 @@ class GuideConfig:
     # steps' head and n_components): where the episode starts is placed from doors seen much later,
     # a wider question than each step's (docs/findings.md#the-first-steps-message)
     start_components: int | None = None
+    # the model's emission log-likelihood of each step at this many points over +-knot_half_width,
+    # normalised per step, as a BiLSTM input (0: none): where each step could be, by the model's own
+    # maps, so that evidence against a place (a door opened unpaid) is an input and not a conjunction
+    # the LSTM must learn (1-D latents; docs/findings.md#the-likelihood-as-an-input)
+    likelihood_input: int = 0
 
     def __post_init__(self) -> None:
         if self.combiner not in ("residual", "full", "smoother"):
@@ -120,6 +125,8 @@ class GuideConfig:
         for name in ("rnn_hidden", "combiner_hidden", "n_components"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.likelihood_input < 0 or self.likelihood_input == 1:
+            raise ValueError(f"likelihood_input must be 0 (none) or >= 2 points, got {self.likelihood_input}")
         if self.start_components is not None:
             if self.start_components < 1:
                 raise ValueError(f"start_components must be >= 1 or None, got {self.start_components}")
@@ -167,7 +174,10 @@ class DelipGuide(nn.Module):
         self.latent_dim = D = latent_dim
         self.n_actions = A = model_config.n_actions
         K, H = config.n_components, config.combiner_hidden
-        n_in = model_config.obs_dim + A + (1 if config.reward_input else 0) + (D if config.message_frame == "reckoned" else 0)
+        if config.likelihood_input and D != 1:
+            raise ValueError(f"likelihood_input needs a 1-D latent (its points are a 1-D grid), got latent_dim {D}")
+        n_in = (model_config.obs_dim + A + (1 if config.reward_input else 0) + (D if config.message_frame == "reckoned" else 0)
+                + config.likelihood_input)
         self.rnn = nn.LSTM(n_in, config.rnn_hidden, batch_first=True, bidirectional=True)
         self.s0 = nn.Parameter(torch.zeros(D))
         # w of the reckoned frame: the model's action offsets where its move is linear or bounded, else the guide's own
@@ -294,12 +304,30 @@ class DelipGuide(nn.Module):
             if rewards is None:
                 raise ValueError("this guide reads rewards (reward_input=True) but none were given")
             parts.insert(1, rewards.unsqueeze(-1))
+        if self.config.likelihood_input:
+            parts.append(self.likelihood_profile(observations, actions, rewards if self.config.reward_input else None))
         summary, _ = self.rnn(torch.cat(parts, dim=-1))  # [B, T, 2 * rnn_hidden]
         # a_{t-1} one-hot with an extra "no previous action" slot at t = 1
         prev = torch.zeros(B, T, A + 1, dtype=observations.dtype, device=observations.device)
         prev[:, 0, A] = 1.0
         prev[:, 1:, :A] = a1[:, :-1]
         return self.in_summary(summary), self.in_action(prev)
+
+    @torch.no_grad()
+    def likelihood_profile(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None,
+                           floor: float = 20.0) -> torch.Tensor:
+        """``likelihood_input`` P: the model's ``log p(o_t, r_t | s)`` at P points over +-knot_half_width,
+        less its maximum over them, floored at -``floor`` and divided by it: ``[B, T, P]`` in [-1, 0]
+        (the model's maps read, not trained)."""
+        if self._move_model is None:
+            raise RuntimeError("this guide reads the model's likelihood (likelihood_input > 0): call bind_model(model) first")
+        P, w = self.config.likelihood_input, self.config.knot_half_width
+        points = torch.linspace(-w, w, P, dtype=self.s0.dtype, device=actions.device)[:, None]
+        maps = tuple(m.detach() for m in self._move_model.emission_maps(points))
+        idx = torch.arange(P, device=actions.device).expand(actions.shape + (P,))
+        ll = emission_at(maps, idx, observations, actions, rewards)
+        ll = (ll - ll.amax(-1, keepdim=True)).clamp(min=-floor) / floor
+        return ll.to(observations.dtype)
 
     def reckoning(self, actions: torch.Tensor) -> torch.Tensor | None:
         """``message_frame="reckoned"``: the dead-reckoned displacement ``c_t = sum_{k<t} w[a_k]``
