@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from delip_pyro import __version__
-from delip_pyro.data import data_tensors
+from delip_pyro.data import collect_random, data_tensors
 from delip_pyro.diagnostics.alignment import align
 from delip_pyro.diagnostics.quality import exact_grid, exact_state_means
 from delip_pyro.envs.doors import OPEN, layout
@@ -98,6 +98,13 @@ def misplaced(model, guide, held, worst: int, part: float, points: int, start: b
     return out
 
 
+def training_episodes(seed: int, n: int, env, episodes: int = 8000, holdout: float = 0.1):
+    """The first ``n`` training episodes of a benchmark run of ``seed``: its ``episodes`` collected as
+    ``scripts/bench_model_quality.py`` does, split as ``delip train`` splits them (``holdout``)."""
+    train, _ = collect_random(episodes, seed=seed, config=env).split(holdout, seed=seed)
+    return train.subset(slice(0, n))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_checkpoint_arguments(p, episodes=500)
@@ -105,9 +112,14 @@ def main(argv=None) -> int:
     p.add_argument("--part", type=float, default=2.0, help="units of position at which the two paths count as apart")
     p.add_argument("--points", type=int, default=481, help="grid points of the exact posterior")
     p.add_argument("--start", action="store_true", help="also compare q(s_1) with the exact p(s_1 | the episode)")
+    p.add_argument("--training", type=int, default=0, metavar="N",
+                   help="score the first N of the checkpoint's own training episodes instead (the benchmark's "
+                        "8,000 of its seed, less delip train's held-out tenth), to tell a fit from a generalisation")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     for path, seed, model, guide, held in scored_checkpoints(args):
+        if args.training:
+            held = training_episodes(seed, args.training, layout(args.layout))
         print(json.dumps({"checkpoint": path, "seed": seed, **misplaced(model, guide, held, args.worst, args.part, args.points, args.start, layout(args.layout)),
                           "version": __version__}), flush=True)
     return 0

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from probe_guide_misplaced import _modes, cues, misplaced, start_posteriors, start_rows  # noqa: E402
+from probe_guide_misplaced import _modes, cues, misplaced, start_posteriors, start_rows, training_episodes  # noqa: E402
 
 from delip_pyro.data import collect_random, data_tensors  # noqa: E402
 from delip_pyro.envs.doors import DoorsConfig  # noqa: E402
@@ -54,3 +54,12 @@ def test_total_variation_and_modes_on_known_distributions():
     assert rows[0]["tv"] == pytest.approx(0.0, abs=1e-9) and rows[1]["tv"] == pytest.approx(1.0, abs=1e-3)
     assert every["tv_over_0_5"] == pytest.approx(0.5) and rows[1]["means_apart"] == pytest.approx(6.0, abs=0.05)
     assert [m[0] for m in _modes(grid, two)] == [-2.0, 3.0]
+
+
+def test_the_training_episodes_are_the_benchmarks_less_the_held_out_tenth():
+    """The first n of the split that delip train keeps for training, from the benchmark's collection."""
+    env = DoorsConfig()
+    got = training_episodes(3, 5, env, episodes=40)
+    train, held = collect_random(40, seed=3, config=env).split(0.1, seed=3)
+    assert got.n_episodes == 5 and np.array_equal(got.observations, train.observations[:5])
+    assert not any(np.array_equal(got.observations[0], h) for h in held.observations)
