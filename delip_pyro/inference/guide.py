@@ -323,7 +323,7 @@ class DelipGuide(nn.Module):
             raise RuntimeError("this guide reads the model's likelihood (likelihood_input > 0): call bind_model(model) first")
         P, w = self.config.likelihood_input, self.config.knot_half_width
         points = torch.linspace(-w, w, P, dtype=self.s0.dtype, device=actions.device)[:, None]
-        maps = tuple(m.detach() for m in self._move_model.emission_maps(points))
+        maps = self._move_model.emission_maps(points)
         idx = torch.arange(P, device=actions.device).expand(actions.shape + (P,))
         ll = emission_at(maps, idx, observations, actions, rewards)
         ll = (ll - ll.amax(-1, keepdim=True)).clamp(min=-floor) / floor
