@@ -70,7 +70,7 @@ def step_kls(model, guide, obs, act, rew, grid, n_window: int = 321, half_width_
     loc0, scale0 = model.prior_params()
     logp = torch.distributions.Normal(loc0[0], scale0[0]).log_prob(x1) + emission_log_density(model, x1, obs[:, 0], act[:, 0], rew[:, 0]) + interp_log(grid.float(), log_rest[:, 0], x1)
     maps = guide.emission_maps()  # None unless the guide holds the model's emission
-    q1 = guide.step_distribution(pre[:, 0], guide.s0.expand(B, -1), start=True, evidence=guide.evidence(maps, obs, act, rew, 0))
+    q1 = guide.start_distribution(obs, act, rew, pre)
     logq = q1.log_prob(x1.T[..., None]).T
     kl[:, 0] = _kl_on_points(logq, logp, x1)
     # t >= 2: a window around the model's move from the guide's s_{t-1}

@@ -33,13 +33,8 @@ def start_posteriors(model, guide, obs, act, rew, around: torch.Tensor, points: 
     (its density on the grid, normalised there), for a 1-D model."""
     grid = exact_grid(model, around, points)
     _, gamma = smooth(*model_on_grid(model, grid, obs, act, rew), act)
-    g_rew = rew if guide.config.reward_input else None
-    pre = guide._pre_activations(obs, act, g_rew)
-    shift = guide.reckoning(act)
-    q = guide.step_distribution(pre[:, 0], guide.s0.expand(act.shape[0], -1), start=True,
-                                evidence=guide.evidence(guide.emission_maps(), obs, act, g_rew, 0),
-                                shift=None if shift is None else shift[:, 0])
-    log_q = q.log_prob(grid.to(pre.dtype)[:, None, None]).T.double()  # [B, G]
+    q = guide.start_distribution(obs, act, rew)
+    log_q = q.log_prob(grid.to(guide.s0.dtype)[:, None, None]).T.double()  # [B, G]
     return grid.numpy(), gamma[:, 0].numpy(), torch.softmax(log_q, -1).numpy()
 
 

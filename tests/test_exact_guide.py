@@ -206,6 +206,7 @@ def test_the_pyro_guide_scores_its_draws_as_log_prob_does():
     tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
     tr.compute_log_prob()
     from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(tr.nodes["s_1"]["log_prob"], guide.start_distribution(obs, act, rew).log_prob(tr.nodes["s_1"]["value"]), atol=1e-5)
     assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-4)
 
 
@@ -227,6 +228,7 @@ def test_the_models_move_makes_the_guide_step_the_models_transition_times_the_me
     tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
     tr.compute_log_prob()
     from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(tr.nodes["s_1"]["log_prob"], guide.start_distribution(obs, act, rew).log_prob(tr.nodes["s_1"]["value"]), atol=1e-5)
     assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-4)
     assert guide.sample_states(obs, act, rew).shape == (3, 9, 1)
     unbound = DelipGuide(1, GuideConfig(combiner="smoother", move="model"))
@@ -287,6 +289,7 @@ def test_the_models_emission_makes_the_step_the_models_move_times_its_emission()
     tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
     tr.compute_log_prob()
     from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(tr.nodes["s_1"]["log_prob"], guide.start_distribution(obs, act, rew).log_prob(tr.nodes["s_1"]["value"]), atol=1e-5)
     assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-3)
     assert guide.sample_states(obs, act, rew, mean=True).shape == (2, 9, 1)
 
@@ -328,6 +331,7 @@ def test_the_models_emission_at_the_first_step_alone():
     tr.compute_log_prob()
     assert type(tr.nodes["s_1"]["fn"]).__name__ == "TiltedNormal" and type(tr.nodes["s_2"]["fn"]).__name__ == "MixtureOfDiagNormals"
     from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(tr.nodes["s_1"]["log_prob"], guide.start_distribution(obs, act, rew).log_prob(tr.nodes["s_1"]["value"]), atol=1e-5)
     assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-3)
 
 
@@ -398,6 +402,7 @@ def test_a_message_on_knots_tilts_the_models_move_and_emission():
     tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
     tr.compute_log_prob()
     from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(tr.nodes["s_1"]["log_prob"], guide.start_distribution(obs, act, rew).log_prob(tr.nodes["s_1"]["value"]), atol=1e-5)
     assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-3)
 
 
@@ -446,6 +451,7 @@ def test_a_reckoned_guide_scores_its_draws_as_log_prob_does(emission):
     tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
     tr.compute_log_prob()
     from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(tr.nodes["s_1"]["log_prob"], guide.start_distribution(obs, act, rew).log_prob(tr.nodes["s_1"]["value"]), atol=1e-5)
     assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-4)
     with pytest.raises(ValueError, match="needs the step's shift"):
         guide.step_distribution(torch.zeros(1, guide.config.combiner_hidden), torch.zeros(1, 1), start=True,
@@ -475,15 +481,13 @@ def test_a_first_step_message_of_its_own_scores_its_draws_as_log_prob_does(emiss
     tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
     tr.compute_log_prob()
     from_sites = sum(tr.nodes[f"s_{t + 1}"]["log_prob"] for t in range(9))
+    assert torch.allclose(tr.nodes["s_1"]["log_prob"], guide.start_distribution(obs, act, rew).log_prob(tr.nodes["s_1"]["value"]), atol=1e-5)
     assert torch.allclose(from_sites, guide.log_prob(tr.nodes["_RETURN"]["value"], obs, act, rew), atol=1e-4)
     # the start's head moves q(s_1) alone: log_prob changes by the first step's change only
     states = tr.nodes["_RETURN"]["value"]
 
     def first_step():
-        pre, c = guide._pre_activations(obs, act, rew), guide.reckoning(act)
-        ev = guide.evidence(guide.emission_maps(), obs, act, rew, 0)
-        d = guide.step_distribution(pre[:, 0], guide.s0.expand(3, -1), start=True, evidence=ev, shift=None if c is None else c[:, 0])
-        return d.log_prob(states[:, 0])
+        return guide.start_distribution(obs, act, rew).log_prob(states[:, 0])
 
     before, first_before = guide.log_prob(states, obs, act, rew), first_step()
     with torch.no_grad():

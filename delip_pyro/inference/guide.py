@@ -557,6 +557,16 @@ class DelipGuide(nn.Module):
             return first + rest.log_prob(states[:, 1:]).sum(-1)
         return sum(self.step_distribution(pre[:, t], prev[:, t], start=t == 0).log_prob(states[:, t]) for t in range(T))
 
+    def start_distribution(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None = None,
+                           pre: torch.Tensor | None = None) -> TorchDistribution:
+        """``q(s_1 | o, r, a)`` for a batch of episodes ``[B, T, ...]``, batch shape ``[B]``: the first step
+        as :meth:`guide` draws it (``pre``: :meth:`_pre_activations`, if already computed)."""
+        pre = self._pre_activations(observations, actions, rewards) if pre is None else pre
+        shift = self.reckoning(actions)
+        evidence = self.evidence(self.emission_maps(), observations, actions, rewards, 0)
+        return self.step_distribution(pre[:, 0], self.s0.expand(actions.shape[0], -1), start=True, evidence=evidence,
+                                      shift=None if shift is None else shift[:, 0])
+
     @torch.no_grad()
     def sample_states(self, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None = None, mean: bool = False) -> torch.Tensor:
         """States ``[B, T, D]`` drawn from the guide (or, with ``mean``, each step's mixture mean
