@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
+import functools
+import inspect
+import io
+import textwrap
+import tokenize
 import typing
 from typing import Any, TypeVar
 
@@ -66,8 +72,39 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, prefix: 
             kwargs.update(type=_or_none(hint), metavar=hint.__name__.upper() + "|none")
         else:
             kwargs.update(type=hint)
-        kwargs["help"] = f"(default: {default})"
+        described = field_comments(cls).get(f.name, "").replace("%", "%%")  # argparse %-formats help
+        kwargs["help"] = f"{described} (default: {default})" if described else f"(default: {default})"
         group.add_argument(name, **kwargs)
+
+
+@functools.cache
+def field_comments(cls: type) -> dict[str, str]:
+    """Each field's comment in ``cls``'s source (the comment lines just above it and any on its
+    line), as one line: the options' help says what the code's own comments say. Empty without source."""
+    try:
+        source = textwrap.dedent(inspect.getsource(cls))
+    except (OSError, TypeError):
+        return {}
+    comments, code_lines = {}, set()
+    for tok in tokenize.generate_tokens(io.StringIO(source).readline):
+        if tok.type == tokenize.COMMENT:
+            comments[tok.start[0]] = tok.string.lstrip("#").strip()
+        elif tok.type not in (tokenize.NL, tokenize.NEWLINE, tokenize.INDENT, tokenize.DEDENT, tokenize.ENDMARKER):
+            code_lines.add(tok.start[0])
+    body = ast.parse(source).body[0].body
+    out = {}
+    for node in body:
+        if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
+            continue
+        above, line = [], node.lineno - 1
+        while line in comments and line not in code_lines:
+            above.insert(0, comments[line])
+            line -= 1
+        own = [comments[n] for n in range(node.lineno, node.end_lineno + 1) if n in comments]
+        text = " ".join(above + own)
+        if text:
+            out[node.target.id] = text
+    return out
 
 
 def dataclass_from_arguments(cls: type[T], args: argparse.Namespace, prefix: str = "") -> T:

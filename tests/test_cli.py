@@ -1,5 +1,7 @@
 """The `delip` command line: collect and info, as a user runs them."""
 
+import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -7,6 +9,7 @@ import sys
 import numpy as np
 
 from delip_pyro.cli import main
+from delip_pyro.config import add_dataclass_arguments, field_comments
 from delip_pyro.data import TrajectoryDataset
 
 
@@ -115,3 +118,25 @@ def test_every_command_refuses_an_out_it_cannot_write_before_working(tmp_path, c
         assert main([command, *args, "--out", str(bad)]) == 2, command
         err = capsys.readouterr().err.strip()
         assert err == f"delip {command}: error: {bad}: cannot be written: {tmp_path / 'file.txt'} is not a folder", err
+
+
+@dataclasses.dataclass(frozen=True)
+class _Commented:
+    # a first line
+    # and a second
+    width: int = 3  # and its own
+    bare: float = 1.0
+
+    # not a field's: a blank line stands between
+    def method(self) -> int:
+        return self.width
+
+
+def test_each_field_option_says_what_its_comment_says():
+    assert field_comments(_Commented) == {"width": "a first line and a second and its own"}
+    p = argparse.ArgumentParser()
+    add_dataclass_arguments(p, _Commented)
+    assert [a.help for a in p._actions if a.dest in ("width", "bare")] == ["a first line and a second and its own (default: 3)", "(default: 1.0)"]
+    r = subprocess.run([sys.executable, "-m", "delip_pyro", "train", "--help"], capture_output=True, text=True)
+    start = " ".join(r.stdout.split("--guide-start-components INT|none")[-1].split("--guide-likelihood-input")[0].split())
+    assert r.returncode == 0 and start.startswith("the smoother's mixture message at t = 1 from its own head") and start.endswith("(default: None)")

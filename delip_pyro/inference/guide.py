@@ -45,11 +45,11 @@ class GuideConfig:
     # 32, not the paper's 10: with the exact messages as a teacher it follows the sharper model that
     # joint SVI now learns (docs/findings.md#the-bilstms-size-and-the-sleep-term)
     rnn_hidden: int = 32
-    combiner_hidden: int = 50
-    n_components: int = 4
+    combiner_hidden: int = 50  # units of the combiner's hidden layer
+    n_components: int = 4  # the mixture message's Gaussian components (the paper's 4)
     reward_input: bool = True  # False for reward-free pretraining (the guide never sees rewards)
     clamp_guide: bool = True  # the early variance clamp applies to the guide's components too
-    init_log_var: float = -3.0
+    init_log_var: float = -3.0  # the components' initial log-variance
     # smoother: the move times a learned backward message (docs/findings.md#does-the-guide-localise)
     combiner: Literal["residual", "full", "smoother"] = "smoother"
     # the smoother's move: the model's prior and transition ("model"), which makes q's step the exact
@@ -67,8 +67,8 @@ class GuideConfig:
     # "learned": the message carries the step too. "auto": "first" for a 1-D latent with the model's
     # move, else "learned" (resolved when the guide is built, so a checkpoint stores what was used)
     emission: Literal["auto", "learned", "model", "first"] = "auto"
-    knot_spacing: float = 0.05
-    knot_half_width: float = 24.0
+    knot_spacing: float = 0.05  # the emission's knots: one every this much of the latent
+    knot_half_width: float = 24.0  # the knots, and the likelihood input's points, span +-this
     knot_window: float = 10.0  # after t = 1, the knots within this many of the move's sds are used
     # the smoother's backward message: "mixture", a K-component Gaussian mixture (the paper's family);
     # "knots", a log-message read from the summary at coarse knots every message_spacing over
@@ -76,7 +76,7 @@ class GuideConfig:
     # of the episode cuts the latent (emission "model" only: every step is then tilted on knots;
     # docs/findings.md#a-message-on-knots)
     message: Literal["mixture", "knots"] = "mixture"
-    message_spacing: float = 0.25
+    message_spacing: float = 0.25  # the knots message's spacing (message "knots")
     # where the mixture message's means are read from: "absolute", the summary alone; "reckoned",
     # offsets from the episode's dead-reckoned displacement c_t = sum_{k<t} w[a_k] (w [A, D]: the
     # model's action offsets where the guide reads the model's linear or bounded move, else learned),
