@@ -31,7 +31,7 @@ from delip_pyro.inference.init.start import InitConfig
 from delip_pyro.inference.loading import load_model_and_guide
 from delip_pyro.inference.model import ModelConfig
 from delip_pyro.inference.training import TrainConfig, Trainer
-from delip_pyro.io import atomic_write_json, run_metadata
+from delip_pyro.io import atomic_write_json, run_metadata, source_commit
 
 
 def main(argv=None) -> int:
@@ -51,6 +51,7 @@ def main(argv=None) -> int:
     p.add_argument("--force", action="store_true")
     args = p.parse_args(argv)
     warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+    source_commit()  # read (and cached) now: the results record the code the runs started from, not a later checkout's
     out = Path(args.out)
     # a wall-clock budget, if given, replaces the step limit (unless --train sets one)
     budget = {"time_budget_s": args.budget_s, "max_steps": 0} if args.budget_s else {}
