@@ -516,6 +516,42 @@ def test_a_first_step_message_of_its_own_is_validated_and_off_by_default():
         GuideConfig(start_components=8, emission="model", message="knots")
 
 
+def test_the_start_by_regions_scores_where_its_draws_land_and_trains():
+    """start_gradient regions: the guide's q(s_1) site carries a score function (its region's log
+    mass, 0 where q(s_1) has one mode), Trace_ELBO backpropagates through it, and the draws'
+    density is the pathwise guide's."""
+    import pyro
+    from pyro import poutine
+    from pyro.infer import Trace_ELBO
+
+    torch.manual_seed(5)
+    obs, act, rew = torch.rand(4, 9, 3), torch.randint(0, 3, (4, 9)), torch.rand(4, 9)
+    model, guide = build(ModelConfig(latent_dim=1), GuideConfig(start_gradient="regions"))
+    with torch.no_grad():  # a two-mode message: components at -8 and +8
+        guide.out_message.bias[4:8] = torch.tensor([-8.0, -8.0, 8.0, 8.0]) / guide.config.init_start_spread
+        guide.out_message.bias[8:12] = -2.0
+    tr = poutine.trace(guide.guide).get_trace(obs, act, rew, register=False)
+    fn = tr.nodes["s_1"]["fn"]
+    assert fn.regions and not tr.nodes["s_2"]["fn"].__dict__.get("regions", False)
+    parts = fn.score_parts(tr.nodes["s_1"]["value"])
+    assert parts.score_function.shape == (4,) and bool((parts.score_function < 0).all())  # each draw in one of two modes
+    assert torch.allclose(parts.log_prob, fn.log_prob(tr.nodes["s_1"]["value"]))
+    pyro.clear_param_store()
+    loss = Trace_ELBO().differentiable_loss(model.model, guide.guide, obs, act, rew)
+    loss.backward()
+    assert torch.isfinite(guide.out_message.weight.grad).all() and float(guide.out_message.weight.grad.abs().sum()) > 0
+
+
+def test_the_start_by_regions_is_validated():
+    assert GuideConfig().start_gradient == "pathwise"
+    with pytest.raises(ValueError, match="start_gradient must be 'pathwise' or 'regions'"):
+        GuideConfig(start_gradient="score")
+    with pytest.raises(ValueError, match="start_gradient='regions' needs q\\(s_1\\) to hold the model's emission"):
+        GuideConfig(start_gradient="regions", emission="learned")
+    with pytest.raises(ValueError, match="start_gradient regions splits a 1-D q\\(s_1\\)"):
+        GuideConfig(start_gradient="regions").resolved(2)
+
+
 def test_the_likelihood_input_is_where_the_models_maps_place_each_step():
     """likelihood_input P: a [B, T, P] profile in [-1, 0] with its top at 0. With the task's own model,
     an opening at a door that earns nothing is evidence against the goal's door (6) and not against

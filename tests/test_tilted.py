@@ -87,3 +87,53 @@ def test_a_batch_scores_each_row_and_validates_its_shapes():
     assert d.rsample((2,)).shape == (2, 4, 1)
     with pytest.raises(ValueError, match="TiltedNormal needs"):
         TiltedNormal(torch.zeros(3), torch.ones(3), KNOTS, STEP)
+
+
+def _two_modes(theta: torch.Tensor, regions: bool) -> TiltedNormal:
+    """Two modes at -1.5 and +1.5 with a valley of 200 nats between them; ``theta`` lifts the right one."""
+    x = KNOTS
+    tilt = -200.0 * (x.abs() < 0.5).double() - 20.0 * (x.abs() - 1.5) ** 2 + theta * (x > 0).double()
+    return TiltedNormal(torch.zeros(1, 1, dtype=torch.float64), torch.full((1, 1), 2.0, dtype=torch.float64), KNOTS, tilt, regions=regions)
+
+
+def test_regions_split_at_the_valleys_and_keep_the_density():
+    d = _two_modes(torch.tensor(0.0, dtype=torch.float64), regions=True)
+    rid = d.region_ids()[0]
+    assert int(rid.max()) == 1 and bool((rid[:-1] <= rid[1:]).all())  # two regions, in order
+    s = d.rsample((4000,))
+    below, log_mass = d._region_of(d._segment_of(s[..., 0].double()))
+    right = s[..., 0] > 0
+    assert torch.allclose(log_mass[right].exp(), torch.tensor(0.5, dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(below[right], torch.tensor(0.5, dtype=torch.float64), atol=1e-6) and float(below[~right].abs().max()) < 1e-12
+    plain = _two_modes(torch.tensor(0.0, dtype=torch.float64), regions=False)
+    assert torch.equal(d.log_prob(s), plain.log_prob(s))
+
+
+@pytest.mark.parametrize("regions", [False, True])
+def test_the_elbo_gradient_that_moves_mass_between_modes(regions):
+    """E_q[f] with f = -50 on the right mode (smooth, flat in each mode): the true gradient in
+    ``theta`` is -50 p (1 - p) = -12.5 at p = 1/2 (the loss's: +12.5). The implicit gradient through
+    the whole CDF sees it only by draws in the valley (none here), so it misses it; the regions'
+    score function sees it."""
+    import pyro
+    from pyro.infer import Trace_ELBO
+
+    theta = torch.tensor(0.0, dtype=torch.float64, requires_grad=True)
+
+    def model():
+        s = pyro.sample("s", pyro.distributions.Normal(torch.zeros(1, dtype=torch.float64), 100.0).to_event(1))
+        pyro.factor("f", -50.0 * torch.sigmoid(s[..., 0] / 0.1))
+
+    def guide():
+        pyro.sample("s", _two_modes(theta, regions).to_event(0))
+
+    pyro.set_rng_seed(0)
+    n = 20000
+    elbo = Trace_ELBO(num_particles=n, vectorize_particles=True, max_plate_nesting=1)
+    loss = elbo.differentiable_loss(model, guide)
+    (grad,) = torch.autograd.grad(loss, theta)
+    # -d ELBO / d theta: the entropy and the prior's parts are symmetric and vanish at theta = 0
+    if regions:
+        assert float(grad) == pytest.approx(12.5, abs=1.5)
+    else:
+        assert abs(float(grad) - 12.5) > 5

@@ -492,6 +492,10 @@ def test_a_guide_on_the_models_move_trains_and_resumes(data, tmp_path):
         Trainer(data, tmp_path / "jit.pt", seed=4, guide_config=GuideConfig(move="model"), config=TrainConfig(**SMALL, elbo="jit"),
                 progress=False, init_config=RANDOM)
     assert not (tmp_path / "jit.pt").exists()
+    with pytest.raises(TrainingError, match="--guide-start-gradient regions needs --elbo trace"):  # RenyiELBO would drop its score function
+        Trainer(data, tmp_path / "iwae.pt", seed=4, guide_config=GuideConfig(start_gradient="regions"), config=TrainConfig(**SMALL, elbo="iwae"),
+                progress=False, init_config=RANDOM)
+    assert not (tmp_path / "iwae.pt").exists()
 
 
 @pytest.mark.parametrize("emission, used", [("model", "model"), ("auto", "first")])

@@ -93,6 +93,11 @@ class GuideConfig:
     # maps, so that evidence against a place (a door opened unpaid) is an input and not a conjunction
     # the LSTM must learn (1-D latents; docs/findings.md#the-likelihood-as-an-input)
     likelihood_input: int = 0
+    # how q(s_1)'s draw (with the model's emission at t = 1) passes gradients: "pathwise", the implicit
+    # gradient through its whole CDF, which moves mass between two modes only by draws in the valley
+    # between them; "regions", split at those valleys: each region's mass by the score function (Pyro's
+    # score_parts, so Trace_ELBO only), the place within it pathwise (docs/findings.md#the-first-steps-lottery)
+    start_gradient: Literal["pathwise", "regions"] = "pathwise"
 
     def __post_init__(self) -> None:
         if self.combiner not in ("residual", "full", "smoother"):
@@ -125,6 +130,11 @@ class GuideConfig:
         for name in ("rnn_hidden", "combiner_hidden", "n_components"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.start_gradient not in ("pathwise", "regions"):
+            raise ValueError(f"start_gradient must be 'pathwise' or 'regions', got {self.start_gradient!r}")
+        if self.start_gradient == "regions" and (self.emission == "learned" or not self.uses_model_move):
+            raise ValueError("start_gradient='regions' needs q(s_1) to hold the model's emission (emission auto, first or "
+                             f"model, with the smoother's model move), got emission {self.emission!r}, combiner {self.combiner!r}, move {self.move!r}")
         if self.likelihood_input < 0 or self.likelihood_input == 1:
             raise ValueError(f"likelihood_input must be 0 (none) or >= 2 points, got {self.likelihood_input}")
         if self.start_components is not None:
@@ -142,6 +152,8 @@ class GuideConfig:
                              f"this latent has {latent_dim} dimensions (use auto or learned)")
         if self.emission != "auto":
             return self
+        if self.start_gradient == "regions" and latent_dim != 1:
+            raise ValueError(f"start_gradient regions splits a 1-D q(s_1) with the model's emission; this latent has {latent_dim} dimensions")
         return replace(self, emission="first" if latent_dim == 1 and self.uses_model_move else "learned")
 
     def tilts(self, start: bool) -> bool:
@@ -251,7 +263,8 @@ class DelipGuide(nn.Module):
             idx = i0.unsqueeze(-1) + torch.arange(W, device=i0.device)
         knots = x[idx]
         log_msg = self.log_message(message, knots.to(message[0].dtype))
-        return TiltedNormal(pred, sigma, knots, emission_at(evidence[0], idx, *evidence[1:]) + log_msg.double())
+        return TiltedNormal(pred, sigma, knots, emission_at(evidence[0], idx, *evidence[1:]) + log_msg.double(),
+                            regions=start and self.config.start_gradient == "regions")
 
     def _mixture_heads(self, H: int, K: int, D: int) -> None:
         """The residual and full combiners' heads: a K-component mixture of steps, and its own for ``q(s_1)``."""

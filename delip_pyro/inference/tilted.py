@@ -8,6 +8,13 @@ within a cell) then cuts the Gaussian where it should, which a product of Gaussi
 (docs/findings.md#the-models-emission-in-the-guide). Draws are exact (segment, then inverse CDF)
 and carry implicit reparameterisation gradients through the CDF, as :mod:`.mixture` does.
 Computed in float64: the segments far from ``mu`` have log-weights of thousands.
+
+With ``regions``, a draw's gradient is split at the valleys between the modes: the mass of the
+region it lands in learns by the score function (Pyro's ``score_parts``), the place within the
+region by the implicit gradient of the region's own CDF. The implicit gradient through the whole
+CDF moves mass between two modes only by the draws in the valley between them, which a sharp tilt
+never makes, so a mode the rest of the episode rules out keeps its mass
+(docs/findings.md#the-first-steps-lottery).
 """
 
 from __future__ import annotations
@@ -16,9 +23,11 @@ import math
 
 import torch
 from pyro.distributions import TorchDistribution, constraints
+from pyro.distributions.score_parts import ScoreParts
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 _FAR = 1e4  # where the flat tails end, in the latent's units
+REGION_FLOOR = 1e-9  # a segment with less mass than this belongs to the region on its left
 
 
 def log_ndtr_diff(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -63,13 +72,14 @@ class TiltedNormal(TorchDistribution):
     support = constraints.real_vector
     has_rsample = True
 
-    def __init__(self, loc: torch.Tensor, scale: torch.Tensor, knots: torch.Tensor, log_tilt: torch.Tensor, validate_args=None):
+    def __init__(self, loc: torch.Tensor, scale: torch.Tensor, knots: torch.Tensor, log_tilt: torch.Tensor, regions: bool = False,
+                 validate_args=None):
         if loc.shape[-1:] != (1,) or scale.shape != loc.shape or knots.shape[-1] < 2 or log_tilt.shape[-1] != knots.shape[-1]:
             raise ValueError(
                 "TiltedNormal needs loc and scale [..., 1] and knots and log_tilt [..., W >= 2]; got "
                 f"{list(loc.shape)}, {list(scale.shape)}, {list(knots.shape)}, {list(log_tilt.shape)}"
             )
-        self.loc, self.scale = loc, scale
+        self.loc, self.scale, self.regions = loc, scale, regions
         batch = torch.broadcast_shapes(loc.shape[:-1], knots.shape[:-1], log_tilt.shape[:-1])
         W = knots.shape[-1]
         self.knots = knots.expand(batch + (W,))
@@ -153,7 +163,37 @@ class TiltedNormal(TorchDistribution):
         j = self._segment_of(s)
         cdf = self._cdf_in(s, j)
         pdf = self._log_prob_in(s, j).exp().detach().clamp_min(1e-30)
+        if self.regions:  # the CDF within the draw's region: F_R = (F - F(region's left end)) / mass_R
+            below, log_mass = self._region_of(j)
+            mass = log_mass.exp()
+            cdf, pdf = (cdf - below) / mass, pdf / mass.detach()
         return (s - (cdf - cdf.detach()) / pdf).to(self.loc.dtype).unsqueeze(-1)
+
+    def region_ids(self) -> torch.Tensor:
+        """Each segment's region ``[..., W + 1]`` (no gradient): a region starts at each run of
+        segments holding at least ``REGION_FLOOR`` of the mass and takes the emptier ones after it."""
+        with torch.no_grad():
+            occupied = torch.softmax(self._log_mass, -1) >= REGION_FLOOR
+            starts = occupied & ~torch.cat([torch.zeros_like(occupied[..., :1]), occupied[..., :-1]], -1)
+            return (torch.cumsum(starts.long(), -1) - 1).clamp_min(0)
+
+    def _region_of(self, j: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """For draws in segments ``j [...]``: the mass left of their region and the log of its mass (float64)."""
+        rid = self.region_ids()
+        r = _at(rid.expand(j.shape + rid.shape[-1:]), j)
+        log_w = self._log_mass - self._log_z.unsqueeze(-1)
+        same = rid.expand(j.shape + rid.shape[-1:]) == r.unsqueeze(-1)
+        left = rid.expand(j.shape + rid.shape[-1:]) < r.unsqueeze(-1)
+        below = (log_w.exp() * left).sum(-1)
+        return below, torch.logsumexp(log_w.masked_fill(~same, -math.inf), -1)
+
+    def score_parts(self, value: torch.Tensor) -> ScoreParts:
+        """With ``regions``: the score function of the region's mass beside the pathwise parts."""
+        log_prob = self.log_prob(value)
+        if not self.regions:
+            return ScoreParts(log_prob=log_prob, score_function=0, entropy_term=log_prob)
+        v = value.double()[..., 0]
+        return ScoreParts(log_prob=log_prob, score_function=self._region_of(self._segment_of(v))[1].to(log_prob.dtype), entropy_term=log_prob)
 
     def _moments(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``E[s]`` and ``E[s^2]`` ``[..., 1]`` (float64), from each segment's truncated Gaussian."""
@@ -183,4 +223,4 @@ class TiltedNormal(TorchDistribution):
             return self
         W = self.knots.shape[-1]
         return TiltedNormal(self.loc.expand(batch_shape + (1,)), self.scale.expand(batch_shape + (1,)),
-                            self.knots.expand(batch_shape + (W,)), self.log_tilt.expand(batch_shape + (W,)))
+                            self.knots.expand(batch_shape + (W,)), self.log_tilt.expand(batch_shape + (W,)), self.regions)
