@@ -179,19 +179,16 @@ class TiltedNormal(TorchDistribution):
 
     def _region_of(self, j: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """For draws in segments ``j [...]``: the mass left of their region and the log of its mass (float64)."""
-        rid = self.region_ids()
-        r = _at(rid.expand(j.shape + rid.shape[-1:]), j)
+        rid = self.region_ids().expand(j.shape + self._log_mass.shape[-1:])
+        r = rid.gather(-1, j.unsqueeze(-1))  # [..., 1]
         log_w = self._log_mass - self._log_z.unsqueeze(-1)
-        same = rid.expand(j.shape + rid.shape[-1:]) == r.unsqueeze(-1)
-        left = rid.expand(j.shape + rid.shape[-1:]) < r.unsqueeze(-1)
-        below = (log_w.exp() * left).sum(-1)
-        return below, torch.logsumexp(log_w.masked_fill(~same, -math.inf), -1)
+        return (log_w.exp() * (rid < r)).sum(-1), torch.logsumexp(log_w.masked_fill(rid != r, -math.inf), -1)
 
     def score_parts(self, value: torch.Tensor) -> ScoreParts:
         """With ``regions``: the score function of the region's mass beside the pathwise parts."""
-        log_prob = self.log_prob(value)
         if not self.regions:
-            return ScoreParts(log_prob=log_prob, score_function=0, entropy_term=log_prob)
+            return super().score_parts(value)
+        log_prob = self.log_prob(value)
         v = value.double()[..., 0]
         return ScoreParts(log_prob=log_prob, score_function=self._region_of(self._segment_of(v))[1].to(log_prob.dtype), entropy_term=log_prob)
 
