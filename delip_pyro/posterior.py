@@ -262,6 +262,11 @@ def log_weights_by_site(model, guide, obs, act, rew, k: int, use_rewards: bool) 
     """Each sample site's part of ``log p(o, r, s | a) - log q(s | o, r, a)`` for ``k`` guide draws
     per episode, ``{name: [k, B]}`` float64: the model's sites by name (``obs``, ``reward``, ``s_t``),
     the guide's ``-log q`` as ``q:s_t``. They sum to the log weight; the draws use torch's global RNG."""
+    return draws_by_site(model, guide, obs, act, rew, k, use_rewards)[0]
+
+
+def draws_by_site(model, guide, obs, act, rew, k: int, use_rewards: bool) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """:func:`log_weights_by_site`'s parts and the draws themselves, states ``[k, B, T, D]``."""
     B = act.shape[0]
     args = (repeat_draws(obs, k), repeat_draws(act, k), repeat_draws(rew, k))
     guide_tr = poutine.trace(guide.guide).get_trace(*args, register=False)
@@ -273,7 +278,8 @@ def log_weights_by_site(model, guide, obs, act, rew, k: int, use_rewards: bool) 
         for name, site in tr.nodes.items():
             if site["type"] == "sample" and not site_is_subsample(site):
                 parts[prefix + name] = sign * site["log_prob"].reshape(k, B, -1).sum(-1).double()
-    return parts
+    states = guide_tr.nodes["_RETURN"]["value"]
+    return parts, states.reshape((k, B) + states.shape[1:])
 
 
 def _log_weights(model, guide, obs, act, rew, k: int, use_rewards: bool) -> torch.Tensor:

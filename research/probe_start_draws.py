@@ -19,13 +19,10 @@ import json
 import numpy as np
 import torch
 
-from pyro import poutine
-from pyro.poutine.util import site_is_subsample
-
 from delip_pyro import __version__
 from delip_pyro.data import data_tensors
 from delip_pyro.inference.init.exact_guide import exact_log_likelihoods
-from delip_pyro.posterior import repeat_draws
+from delip_pyro.posterior import draws_by_site
 
 from _checkpoints import add_checkpoint_arguments, scored_checkpoints
 from probe_guide_misplaced import start_posteriors
@@ -46,7 +43,8 @@ def draws_by_start(model, guide, obs, act, rew, draws: int, seed: int, points: i
     B = act.shape[0]
     around = guide.sample_states(obs, act, rew if guide.config.reward_input else None, mean=True)
     grid, exact, q = start_posteriors(model, guide, obs, act, rew, around, points)
-    stray_q = np.array([q[b][_near_mass(grid, exact[b : b + 1], grid[None, :], near)[0] < floor].sum() for b in range(B)])
+    near_each = _near_mass(grid, exact, np.broadcast_to(grid[:, None], (grid.size, B)), near).T  # [B, G]
+    stray_q = (q * (near_each < floor)).sum(-1)
     torch.manual_seed(seed)
     log_w, s1 = [], []
     chunk = max(1, 2048 // draws)
@@ -65,17 +63,8 @@ def draws_by_start(model, guide, obs, act, rew, draws: int, seed: int, points: i
 def _weights_and_starts(model, guide, obs, act, rew, k: int) -> tuple[np.ndarray, np.ndarray]:
     """``k`` draws per episode: their log weights ``log p(o, r, s | a) - log q(s | o, r, a)`` and
     their ``s_1``, each ``[k, B]``."""
-    B = act.shape[0]
-    args = (repeat_draws(obs, k), repeat_draws(act, k), repeat_draws(rew, k))
-    guide_tr = poutine.trace(guide.guide).get_trace(*args, register=False)
-    model_tr = poutine.trace(poutine.replay(model.model, trace=guide_tr)).get_trace(*args, register=False)
-    log_w = torch.zeros(k, B, dtype=torch.float64)
-    for tr, sign in ((model_tr, 1.0), (guide_tr, -1.0)):
-        tr.compute_log_prob()
-        for site in tr.nodes.values():
-            if site["type"] == "sample" and not site_is_subsample(site):
-                log_w += sign * site["log_prob"].reshape(k, B, -1).sum(-1).double()
-    return log_w.numpy(), guide_tr.nodes["s_1"]["value"][..., 0].reshape(k, B).double().numpy()
+    parts, states = draws_by_site(model, guide, obs, act, rew, k, use_rewards=rew is not None)
+    return sum(parts.values()).numpy(), states[:, :, 0, 0].double().numpy()
 
 
 def summarise(path: str, r: dict, T: int, top: int) -> dict:
