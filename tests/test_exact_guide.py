@@ -1,6 +1,7 @@
 """The exact-posterior start of the guide: grid messages and paths, the smoother combiner, the bounded transition."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -544,8 +545,15 @@ def test_the_start_by_regions_scores_where_its_draws_land_and_trains():
 
 def test_the_start_by_regions_is_validated():
     assert GuideConfig().start_gradient == "pathwise"
-    with pytest.raises(ValueError, match="start_gradient must be 'pathwise' or 'regions'"):
+    with pytest.raises(ValueError, match="start_gradient must be 'auto', 'pathwise' or 'regions'"):
         GuideConfig(start_gradient="score")
+    auto = GuideConfig(start_gradient="auto")  # regions only where q(s_1) holds the model's emission
+    assert (auto.resolved(1).start_gradient, auto.resolved(2).start_gradient) == ("regions", "pathwise")
+    assert replace(auto, emission="learned").resolved(1).start_gradient == "pathwise"
+    assert replace(auto, move="learned").resolved(1).start_gradient == "pathwise"
+    assert DelipGuide(1, auto).config.start_gradient == "regions"  # a checkpoint stores what was used
+    saved = {k: v for k, v in auto.resolved(1).to_dict().items() if k != "start_gradient"}
+    assert GuideConfig.from_saved(saved).start_gradient == "pathwise"  # checkpoints that predate the field
     with pytest.raises(ValueError, match="start_gradient='regions' needs q\\(s_1\\) to hold the model's emission"):
         GuideConfig(start_gradient="regions", emission="learned")
     with pytest.raises(ValueError, match="start_gradient regions splits a 1-D q\\(s_1\\)"):

@@ -496,6 +496,10 @@ def test_a_guide_on_the_models_move_trains_and_resumes(data, tmp_path):
         Trainer(data, tmp_path / "iwae.pt", seed=4, guide_config=GuideConfig(start_gradient="regions"), config=TrainConfig(**SMALL, elbo="iwae"),
                 progress=False, init_config=RANDOM)
     assert not (tmp_path / "iwae.pt").exists()
+    for elbo, used in (("iwae", "pathwise"), ("trace", "regions")):  # auto: regions only where Trace_ELBO reads them
+        tr = Trainer(data, tmp_path / f"auto_{elbo}.pt", seed=4, guide_config=GuideConfig(start_gradient="auto"),
+                     config=TrainConfig(**SMALL, elbo=elbo), progress=False, init_config=RANDOM)
+        assert tr.guide_config.start_gradient == used and tr.guide.config.start_gradient == used
 
 
 @pytest.mark.parametrize("emission, used", [("model", "model"), ("auto", "first")])

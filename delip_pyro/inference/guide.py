@@ -96,8 +96,10 @@ class GuideConfig:
     # how q(s_1)'s draw (with the model's emission at t = 1) passes gradients: "pathwise", the implicit
     # gradient through its whole CDF, which moves mass between two modes only by draws in the valley
     # between them; "regions", split at those valleys: each region's mass by the score function (Pyro's
-    # score_parts, so Trace_ELBO only), the place within it pathwise (docs/findings.md#the-first-steps-lottery)
-    start_gradient: Literal["pathwise", "regions"] = "pathwise"
+    # score_parts, so Trace_ELBO only), the place within it pathwise (docs/findings.md#the-first-steps-lottery).
+    # "auto": regions where q(s_1) holds the model's emission of a 1-D latent, else pathwise (resolved when
+    # the guide is built; the trainer makes it pathwise for any --elbo but trace)
+    start_gradient: Literal["auto", "pathwise", "regions"] = "pathwise"
 
     def __post_init__(self) -> None:
         if self.combiner not in ("residual", "full", "smoother"):
@@ -130,8 +132,8 @@ class GuideConfig:
         for name in ("rnn_hidden", "combiner_hidden", "n_components"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.start_gradient not in ("pathwise", "regions"):
-            raise ValueError(f"start_gradient must be 'pathwise' or 'regions', got {self.start_gradient!r}")
+        if self.start_gradient not in ("auto", "pathwise", "regions"):
+            raise ValueError(f"start_gradient must be 'auto', 'pathwise' or 'regions', got {self.start_gradient!r}")
         if self.start_gradient == "regions" and (self.emission == "learned" or not self.uses_model_move):
             raise ValueError("start_gradient='regions' needs q(s_1) to hold the model's emission (emission auto, first or "
                              f"model, with the smoother's model move), got emission {self.emission!r}, combiner {self.combiner!r}, move {self.move!r}")
@@ -145,16 +147,19 @@ class GuideConfig:
                                  f"got combiner {self.combiner!r} and message {self.message!r}")
 
     def resolved(self, latent_dim: int) -> "GuideConfig":
-        """This configuration with ``emission="auto"`` made concrete for a ``latent_dim``-D latent;
-        refuses an emission on knots for a latent of more than one dimension."""
+        """This configuration with ``emission`` and ``start_gradient`` "auto" made concrete for a
+        ``latent_dim``-D latent; refuses an emission on knots for a latent of more than one dimension."""
         if self.emission in ("model", "first") and latent_dim != 1:
             raise ValueError(f"emission {self.emission} puts the model's emission on knots of a 1-D latent; "
                              f"this latent has {latent_dim} dimensions (use auto or learned)")
-        if self.emission != "auto":
-            return self
         if self.start_gradient == "regions" and latent_dim != 1:
             raise ValueError(f"start_gradient regions splits a 1-D q(s_1) with the model's emission; this latent has {latent_dim} dimensions")
-        return replace(self, emission="first" if latent_dim == 1 and self.uses_model_move else "learned")
+        out = self
+        if out.emission == "auto":
+            out = replace(out, emission="first" if latent_dim == 1 and out.uses_model_move else "learned")
+        if out.start_gradient == "auto":
+            out = replace(out, start_gradient="regions" if out.tilts(start=True) else "pathwise")
+        return out
 
     def tilts(self, start: bool) -> bool:
         """Whether ``q(s_t | s_{t-1})`` holds the model's emission of its step (``start``: ``t = 1``)."""
@@ -172,7 +177,7 @@ class GuideConfig:
     def from_saved(cls, d: dict) -> "GuideConfig":
         """The configuration a checkpoint was trained with; fields it predates keep the behaviour of
         its time (the guide's own move), not today's defaults."""
-        return cls(**{"move": "learned", "emission": "learned", **d})
+        return cls(**{"move": "learned", "emission": "learned", "start_gradient": "pathwise", **d})
 
 
 class DelipGuide(nn.Module):

@@ -470,6 +470,8 @@ class Trainer:
             _check_pretrained(pre, pretrained, data)
         if self.config.elbo == "jit" and guide_config.uses_model_move:
             raise TrainingError("--elbo jit cannot trace a guide whose move is the model's (--guide-move model); use --elbo trace")
+        if guide_config.start_gradient == "auto" and self.config.elbo != "trace":  # only Trace_ELBO reads a score function
+            guide_config = replace(guide_config, start_gradient="pathwise")
         if guide_config.start_gradient == "regions" and self.config.elbo != "trace":
             raise TrainingError(f"--guide-start-gradient regions needs --elbo trace (Trace_ELBO reads its score function), got {self.config.elbo!r}")
         if (self.config.model_states == "exact" or self.config.exact_states_epochs) and model_config.latent_dim != 1:
