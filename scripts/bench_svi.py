@@ -82,7 +82,8 @@ TRAINER_OBJECTIVES = {
 }
 
 
-def bench_trainer(objective: str, data, steps: int, seed: int, move: str, emission: str, rnn_hidden: int, n_components: int) -> dict:
+def bench_trainer(objective: str, data, steps: int, seed: int, move: str, emission: str, rnn_hidden: int, n_components: int,
+                  start_gradient: str = "auto") -> dict:
     """Seconds per SVI step of the Trainer's own objective (``TRAINER_OBJECTIVES``), from a random
     start (the step's cost does not depend on the start, and the grid-EM start takes minutes)."""
     import tempfile
@@ -93,7 +94,8 @@ def bench_trainer(objective: str, data, steps: int, seed: int, move: str, emissi
 
     torch.manual_seed(seed)
     with tempfile.TemporaryDirectory() as tmp:
-        tr = Trainer(data, Path(tmp) / "m.pt", seed=seed, guide_config=GuideConfig(move=move, emission=emission, rnn_hidden=rnn_hidden, n_components=n_components),
+        tr = Trainer(data, Path(tmp) / "m.pt", seed=seed, guide_config=GuideConfig(move=move, emission=emission, rnn_hidden=rnn_hidden, n_components=n_components,
+                                                                         start_gradient=start_gradient),
                      config=TrainConfig(**TRAINER_OBJECTIVES[objective]), init_config=InitConfig(method="random"), progress=False)
         one = torch.tensor(1.0)
         refresh_s = 0.0
@@ -110,7 +112,7 @@ def bench_trainer(objective: str, data, steps: int, seed: int, move: str, emissi
     # the refresh spread over an epoch's steps: what a step costs in training
     per_epoch_step = per_step + refresh_s / max(1, len(tr.sampler))
     return {"objective": objective, "move": move, "emission": tr.guide.config.emission, "rnn_hidden": rnn_hidden, "n_components": n_components,
-            "teacher_weight": tr.config.teacher_weight, "s_per_step": round(per_step, 4),
+            "start_gradient": tr.guide.config.start_gradient, "teacher_weight": tr.config.teacher_weight, "s_per_step": round(per_step, 4),
             "teacher_refresh_s": round(refresh_s, 3), "s_per_step_with_refresh": round(per_epoch_step, 4)}
 
 
@@ -127,6 +129,8 @@ def main(argv=None) -> int:
     p.add_argument("--rnn-hidden", nargs="+", type=int, default=[GuideConfig().rnn_hidden], help="the guide's BiLSTM units (GuideConfig.rnn_hidden)")
     p.add_argument("--components", nargs="+", type=int, default=[GuideConfig().n_components],
                    help="the guide's mixture components (GuideConfig.n_components)")
+    p.add_argument("--start-gradient", nargs="+", default=[GuideConfig().start_gradient], choices=["auto", "pathwise", "regions"],
+                   help="how q(s_1)'s draw passes gradients, with --trainer-objective (GuideConfig.start_gradient)")
     p.add_argument("--elbo", nargs="+", default=["trace"], choices=["trace", "jit"], help="'jit' cannot trace the model's move")
     p.add_argument("--no-epoch", action="store_true", help="skip the full-epoch measurement")
     p.add_argument("--trainer-objective", nargs="+", default=[], choices=sorted(TRAINER_OBJECTIVES),
@@ -153,11 +157,11 @@ def main(argv=None) -> int:
     if "jit" in args.elbo and any(m == "model" for c, m, _ in runs if c == "smoother"):
         p.error("--elbo jit cannot trace the model's move (--move model); pass --elbo trace with it")
     if args.trainer_objective:
-        for objective, move, emission, hidden, k in itertools.product(args.trainer_objective, args.move, args.emission, args.rnn_hidden,
-                                                                      args.components):
-            r = bench_trainer(objective, data, args.steps, args.seed, move, emission, hidden, k)
+        for objective, move, emission, hidden, k, sg in itertools.product(args.trainer_objective, args.move, args.emission, args.rnn_hidden,
+                                                                          args.components, args.start_gradient):
+            r = bench_trainer(objective, data, args.steps, args.seed, move, emission, hidden, k, sg)
             rows.append(r)
-            print(f"trainer {objective:12s} {move:7s} {r['emission']:7s} {hidden:3d} units {k} components {r['s_per_step']:.4f} s/step"
+            print(f"trainer {objective:12s} {move:7s} {r['emission']:7s} {hidden:3d} units {k} components {r['start_gradient']} {r['s_per_step']:.4f} s/step"
                   + (f" ({r['s_per_step_with_refresh']:.4f} with the teacher's refresh of {r['teacher_refresh_s']:.1f} s an epoch)"
                      if r["teacher_refresh_s"] else ""), flush=True)
     bare_runs = [] if args.trainer_objective else runs  # the bare SVI's timings, unless the Trainer's were asked for

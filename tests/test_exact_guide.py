@@ -544,7 +544,7 @@ def test_the_start_by_regions_scores_where_its_draws_land_and_trains():
 
 
 def test_the_start_by_regions_is_validated():
-    assert GuideConfig().start_gradient == "pathwise"
+    assert GuideConfig().start_gradient == "auto"
     with pytest.raises(ValueError, match="start_gradient must be 'auto', 'pathwise' or 'regions'"):
         GuideConfig(start_gradient="score")
     auto = GuideConfig(start_gradient="auto")  # regions only where q(s_1) holds the model's emission

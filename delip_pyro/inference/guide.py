@@ -42,9 +42,10 @@ from .tilted import TiltedNormal
 class GuideConfig:
     """Architecture of the guide (paper: BiLSTM of 10 units, 4-component mixture)."""
 
-    # 32, not the paper's 10: with the exact messages as a teacher it follows the sharper model that
-    # joint SVI now learns (docs/findings.md#the-bilstms-size-and-the-sleep-term)
-    rnn_hidden: int = 32
+    # 64, not the paper's 10: with the exact messages as a teacher it follows the sharper model that
+    # joint SVI learns (docs/findings.md#the-bilstms-size-and-the-sleep-term), and with the start's
+    # regions it places the robot on every seed measured (docs/findings.md#which-guide-is-the-default)
+    rnn_hidden: int = 64
     combiner_hidden: int = 50  # units of the combiner's hidden layer
     n_components: int = 4  # the mixture message's Gaussian components (the paper's 4)
     reward_input: bool = True  # False for reward-free pretraining (the guide never sees rewards)
@@ -99,7 +100,7 @@ class GuideConfig:
     # score_parts, so Trace_ELBO only), the place within it pathwise (docs/findings.md#the-first-steps-lottery).
     # "auto": regions where q(s_1) holds the model's emission of a 1-D latent, else pathwise (resolved when
     # the guide is built; the trainer makes it pathwise for any --elbo but trace)
-    start_gradient: Literal["auto", "pathwise", "regions"] = "pathwise"
+    start_gradient: Literal["auto", "pathwise", "regions"] = "auto"
 
     def __post_init__(self) -> None:
         if self.combiner not in ("residual", "full", "smoother"):

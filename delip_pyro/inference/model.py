@@ -55,7 +55,7 @@ class ModelConfig:
     # the reward's own lower bound on its log-variance: -4.605, sd 0.1, the observations' noise; None
     # (or min_log_var): none. The task's rewards are deterministic, so a free variance falls to
     # min_log_var (sd 0.011), where one reward a misplaced draw gets wrong costs about 4,000 nats and a
-    # few such episodes decide the one-draw ELBO's gap. With the 32-unit guide and the teacher the
+    # few such episodes decide the one-draw ELBO's gap. With a guide of 32 units or more and the teacher the
     # bound keeps every door on the seeds measured and the gap within 0.5 on most; with the former
     # guide it bent 3 seeds of 7 (docs/findings.md#the-one-draw-gaps-tail, #the-rewards-variance)
     reward_min_log_var: float | None = -4.605
