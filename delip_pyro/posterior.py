@@ -220,7 +220,8 @@ def log_marginal_likelihood(
 ) -> dict:
     """Importance-weighted estimate of ``log p(o, r | a)`` per episode, with the guide as proposal.
 
-    Returns per-episode ``elbo`` (the mean log weight) and ``iwae`` (log mean weight, a tighter
+    Returns per-episode ``elbo`` (the mean log weight), ``first_draw`` (the first draw's log weight,
+    a one-draw ELBO) and ``iwae`` (log mean weight, a tighter
     bound that approaches the marginal likelihood as ``n_particles`` grows), and their gap: how
     loose the ELBO is for this guide. ``use_rewards`` (default: when the data hold rewards) switches
     the model's reward site, as in :func:`~delip_pyro.inference.objectives.evaluate_elbo`. Episodes
@@ -251,6 +252,7 @@ def log_marginal_likelihood(
     return {
         "episodes": idx.tolist(),
         "elbo": elbo.cpu().numpy(),
+        "first_draw": log_w[0].cpu().numpy(),  # one draw's log weight: a one-draw ELBO per episode
         "iwae": iwae.cpu().numpy(),
         "gap": (iwae - elbo).cpu().numpy(),
         "n_particles": n_particles,

@@ -87,6 +87,9 @@ def main(argv=None) -> int:
             "elbo_gap_per_step": None if res["heldout_log_likelihood_per_step"] is None else round(res["heldout_log_likelihood_per_step"] - res["heldout_elbo_per_step"], 3),
             # the same gap with the ELBO from the IWAE's 64 draws an episode (one draw is heavy-tailed)
             "elbo_many_draws_gap_per_step": _round(res["elbo_many_draws_gap_per_step"]),
+            # their standard errors over the held-out episodes
+            "elbo_gap_se_per_step": _round(res["elbo_gap_se_per_step"]),
+            "elbo_many_draws_gap_se_per_step": _round(res["elbo_many_draws_gap_se_per_step"]),
             # the model's exact held-out log-likelihood after training less the start's (the trainer's episodes)
             "exact_vs_start": _exact_vs_start(summary),
             "k_step_accuracy": res["k_step_accuracy"],

@@ -193,6 +193,11 @@ def test_exact_states_judge_the_model_apart_from_its_guide():
     many = exact["heldout_elbo_many_draws_per_step"]
     assert many < iwae and abs(many - elbo) < 0.5 * (iwae - elbo) + 0.05
     assert exact["elbo_many_draws_gap_per_step"] == pytest.approx(ll - many)
+    # the gaps' standard errors over the episodes: the one-draw and the 64-draw gaps estimate the
+    # same mean, within a few of them; one draw is the noisier; none without the IWAE's draws
+    se1, se64 = exact["elbo_gap_se_per_step"], exact["elbo_many_draws_gap_se_per_step"]
+    assert 0 < se64 < se1 and abs(exact["elbo_gap_per_step"] - exact["elbo_many_draws_gap_per_step"]) < 4 * se1
+    assert coarse["elbo_gap_se_per_step"] is None and by_guide["elbo_many_draws_gap_se_per_step"] is None
     assert exact["smoother"] is None  # a 1-D latent has its exact answer
     with pytest.raises(ValueError, match="iwae_particles must be an integer >= 0"):
         DiagnosticConfig(iwae_particles=-1)

@@ -78,7 +78,9 @@ def bounds_line(result: dict) -> str:
         bounds.append(f"exact log-likelihood {exact:.3f}")
     line = "per step: " + " <= ".join(bounds)
     if exact is not None:
-        line += f"; gap: ELBO {result['elbo_gap_per_step']:.3f}" + ("" if iwae is None else f", IWAE {result['iwae_gap_per_step']:.3f}")
+        se = result.get("elbo_gap_se_per_step")
+        line += (f"; gap: ELBO {result['elbo_gap_per_step']:.3f}" + ("" if se is None else f" +- {se:.3f}")
+                 + ("" if iwae is None else f", IWAE {result['iwae_gap_per_step']:.3f}"))
     if iwae is None:
         line += " (IWAE skipped)"
     sm = result.get("smoother")

@@ -112,17 +112,31 @@ def exact_grid(model, around: torch.Tensor, n_grid: int = 241, pad: float = 0.1)
 
 
 @torch.no_grad()
-def exact_state_means(model, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None, around: torch.Tensor, n_grid: int = 241) -> tuple[torch.Tensor, float]:
+def exact_posterior(model, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None, around: torch.Tensor,
+                    n_grid: int = 241) -> tuple[torch.Tensor, torch.Tensor]:
     """The posterior means ``E[s_t | o, r, a]`` ``[N, T, 1]`` under a 1-D ``model`` itself, by exact
-    forward-backward on :func:`exact_grid` (``around``: e.g. the guide's states): the states a
-    perfect guide would give, so the alignment judges the model alone. Also the model's
-    log-likelihood ``log p(o, r | a)`` per step (the ELBO's target, without a guide's gap)."""
+    forward-backward on :func:`exact_grid` (``around``: e.g. the guide's states), and each episode's
+    ``log p(o, r | a)`` ``[N]`` (float64)."""
     if model.latent_dim != 1:
         raise ValueError("exact states need a 1-D latent; use states 'guide'")
     grid = exact_grid(model, around, n_grid)
     log_p0, P, log_e = model_on_grid(model, grid, observations, actions, rewards)
     logp, gamma = smooth(log_p0, P, log_e, actions)
-    return (gamma @ grid).float()[..., None], float(logp.mean()) / actions.shape[1]
+    return (gamma @ grid).float()[..., None], logp
+
+
+def exact_state_means(model, observations: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor | None, around: torch.Tensor, n_grid: int = 241) -> tuple[torch.Tensor, float]:
+    """:func:`exact_posterior`'s means, the states a perfect guide would give, so the alignment
+    judges the model alone; and the model's log-likelihood per step (the ELBO's target)."""
+    means, logp = exact_posterior(model, observations, actions, rewards, around, n_grid)
+    return means, float(logp.mean()) / actions.shape[1]
+
+
+def gap_standard_error(exact: np.ndarray, log_weights: np.ndarray, steps: int) -> float:
+    """The standard error of a mean gap per step over episodes: ``exact [N]`` less ``log_weights [N]``
+    (one draw an episode, or the mean of many), over ``steps`` steps an episode."""
+    g = (np.asarray(exact, dtype=np.float64) - np.asarray(log_weights, dtype=np.float64)) / steps
+    return float(g.std(ddof=1) / math.sqrt(len(g))) if len(g) > 1 else float("nan")
 
 
 @torch.no_grad()
@@ -177,16 +191,21 @@ def evaluate_model(
         guide_mean_r2 = align(guide_posterior_means(guide, obs, act, guide_rew, config.guide_draws, seed).cpu().numpy(), data.positions).r2
     has_r = data.has_rewards if use_rewards is None else (use_rewards and data.has_rewards)
     use_exact = config.states == "exact" or (config.states == "auto" and model.latent_dim == 1)
-    exact_ll = None
+    exact_ll = exact_per_episode = None
     if use_exact:
-        states, exact_ll = exact_state_means(model, obs, act, rew if has_r else None, around=states, n_grid=config.exact_points)
+        states, exact_per_episode = exact_posterior(model, obs, act, rew if has_r else None, around=states, n_grid=config.exact_points)
+        exact_ll = float(exact_per_episode.mean()) / act.shape[1]
     al = align(states.cpu().numpy(), data.positions, config.alignment, config.alignment_fit)
     elbo = evaluate_elbo(model, guide, data, seed=seed, use_rewards=has_r)
     iwae = elbo_k = None
+    se = {"one_draw": None, "many_draws": None}
     if config.iwae_particles > 0:
         lml = log_marginal_likelihood(model, guide, data, n_particles=config.iwae_particles, seed=seed, use_rewards=has_r)
         iwae = float(lml["iwae"].mean()) / act.shape[1]
         elbo_k = float(lml["elbo"].mean()) / act.shape[1]  # the same ELBO, from iwae_particles draws an episode
+        if exact_per_episode is not None:  # the one-draw gap's spread from the first of those draws, independent of the ELBO's own
+            ex = exact_per_episode.cpu().numpy()
+            se = {"one_draw": gap_standard_error(ex, lml["first_draw"], act.shape[1]), "many_draws": gap_standard_error(ex, lml["elbo"], act.shape[1])}
     smoother = None
     if model.latent_dim > 1 and config.smoother_particles > 0:
         n = min(config.smoother_episodes, data.n_episodes)
@@ -236,6 +255,9 @@ def evaluate_model(
         "iwae_episodes": data.n_episodes if iwae is not None else 0,
         "heldout_log_likelihood_per_step": exact_ll,  # exact, on a grid (1-D latents with exact states; else None)
         "elbo_gap_per_step": None if exact_ll is None else exact_ll - elbo,
+        # the gaps' standard errors over the episodes (None without the exact likelihood or the IWAE's draws)
+        "elbo_gap_se_per_step": se["one_draw"],
+        "elbo_many_draws_gap_se_per_step": se["many_draws"],
         "iwae_gap_per_step": None if exact_ll is None or iwae is None else exact_ll - iwae,
         "elbo_many_draws_gap_per_step": None if exact_ll is None or elbo_k is None else exact_ll - elbo_k,
         # D > 1: the particle smoother on the first smoother["episodes"] episodes (else None)
