@@ -169,7 +169,7 @@ def test_a_compiled_elbo_fits_at_the_paths_redrawn_since_it_was_traced(pretraine
 
     path, _ = pretrained
     saved = torch.load(path, weights_only=False)
-    saved["guide_config"].update(move="learned", emission="learned")  # JIT traces the guide's own move and message only
+    saved["guide_config"].update(move="learned", emission="learned", start_gradient="pathwise")  # JIT traces the guide's own move and message only
     path = tmp_path / "pre_learned.pt"
     torch.save(saved, path)
     rewarded = collect_random(30, seed=8, n_steps=40)

@@ -486,7 +486,7 @@ def test_a_guide_on_the_models_move_trains_and_resumes(data, tmp_path):
     model, guide, ck = load_model_and_guide(tmp_path / "m.pt")
     assert guide.config.move == "model" and guide._move_model is model
     assert evaluate_elbo(model, guide, tr.heldout_data, seed=3) == evaluate_elbo(tr.model, tr.guide, tr.heldout_data, seed=3)
-    old = {k: v for k, v in ck["guide_config"].items() if k not in ("move", "emission")}  # older than both fields
+    old = {k: v for k, v in ck["guide_config"].items() if k not in ("move", "emission", "start_gradient")}  # older than all three
     assert GuideConfig.from_saved(old).move == "learned"
     with pytest.raises(TrainingError, match="--guide-move model"):  # refused before any work
         Trainer(data, tmp_path / "jit.pt", seed=4, guide_config=GuideConfig(move="model"), config=TrainConfig(**SMALL, elbo="jit"),
@@ -516,7 +516,7 @@ def test_a_guide_on_the_models_emission_trains_and_reloads(data, tmp_path, emiss
     model, guide, ck = load_model_and_guide(tmp_path / "m.pt")
     assert ck["guide_config"]["emission"] == used and guide.config.emission == used and guide._move_model is model
     assert evaluate_elbo(model, guide, tr.heldout_data, seed=3) == evaluate_elbo(tr.model, tr.guide, tr.heldout_data, seed=3)
-    old = {k: v for k, v in ck["guide_config"].items() if k not in ("emission", "knot_spacing", "knot_half_width", "knot_window")}
+    old = {k: v for k, v in ck["guide_config"].items() if k not in ("emission", "knot_spacing", "knot_half_width", "knot_window", "start_gradient")}
     assert GuideConfig.from_saved(old).emission == "learned"
 
 
