@@ -177,7 +177,7 @@ class GuideConfig:
     @classmethod
     def from_saved(cls, d: dict) -> "GuideConfig":
         """The configuration a checkpoint was trained with; fields it predates keep the behaviour of
-        its time (the guide's own move), not today's defaults."""
+        its time (the guide's own move and emission, the pathwise start), not today's defaults."""
         return cls(**{"move": "learned", "emission": "learned", "start_gradient": "pathwise", **d})
 
 
