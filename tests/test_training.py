@@ -472,6 +472,66 @@ def test_the_guide_can_learn_at_its_own_step_size(data, tmp_path):
         TrainConfig(guide_lr=0.0)
 
 
+def test_the_models_step_decays_alone(data, tmp_path):
+    """model_lr_decay: the model's step shrinks by its factor at every step it takes; the guide's stays."""
+    tr = _trainer(data, tmp_path / "m.pt", lr=1e-3, model_lr_decay=0.9, max_epochs=2, freeze_transition_epochs=0)
+    tr.run()
+    store = pyro.get_param_store()
+    lrs = {store.param_name(p): o.param_groups[0]["lr"] for p, o in tr.optim.optim_objs.items()}
+    guide = {n: lr for n, lr in lrs.items() if n.startswith("delip_guide")}
+    model = {n: lr for n, lr in lrs.items() if n.startswith("delip_model")}
+    assert tr.step >= 2 and guide and model
+    assert set(guide.values()) == {1e-3}
+    assert max(model.values()) == pytest.approx(1e-3 * 0.9 ** tr.step)
+    assert "the model's lr times 0.9 a step" in tr.schedule.describe()
+    with pytest.raises(ValueError, match="model_lr_decay must be in"):
+        TrainConfig(model_lr_decay=1.5)
+    with pytest.raises(ValueError, match="model_lr_decay needs clip_norm"):
+        TrainConfig(model_lr_decay=0.99, clip_norm=0)
+
+
+def test_final_guide_epochs_hold_the_model_after_joint_training_and_resume_in_that_phase(data, tmp_path):
+    """--final-guide-epochs: after joint training stops, the guide alone trains for those epochs (the model
+    as joint training left it); the log and the checkpoint say which epochs trained what; a resume mid-phase
+    continues it identically, and a finished run's checkpoint resumed with the option adds the phase."""
+    straight = _trainer(data, tmp_path / "a.pt", max_epochs=2, final_guide_epochs=2, freeze_transition_epochs=0)
+    assert "then 2 epochs of the guide alone, the model held" in straight.schedule.describe()
+    straight.run()
+    assert straight.epoch == 4 and [h["model_trained"] for h in straight.history] == [True, True, False, False]
+    assert straight.stop_reason == "max_epochs (2) reached; then 2 epochs of the guide alone"
+    ck = load_checkpoint(tmp_path / "a.pt")
+    assert ck["joint_end"] == {"epoch": 2, "reason": "max_epochs (2) reached"}
+    joint = _trainer(data, tmp_path / "b.pt", max_epochs=2, freeze_transition_epochs=0)
+    joint.run()
+    b = load_checkpoint(tmp_path / "b.pt")
+    for name in b["model_state"]:  # the final phase left the model where joint training did
+        assert torch.equal(ck["model_state"][name], b["model_state"][name]), name
+    assert any(not torch.equal(ck["guide_state"][n], b["guide_state"][n]) for n in b["guide_state"])
+    later = _trainer(data, tmp_path / "b.pt", max_epochs=2, final_guide_epochs=1, freeze_transition_epochs=0, resume=True)
+    later.run()  # the finished joint run, resumed with the option: one epoch of the guide alone
+    assert later.epoch == 3 and later.history[-1]["model_trained"] is False
+    part = _trainer(data, tmp_path / "c.pt", max_epochs=2, final_guide_epochs=2, freeze_transition_epochs=0)
+    train_epoch = part._train_epoch
+
+    def interrupted_after_the_third(t_start):
+        if part.epoch == 3:  # a checkpoint in the final phase, then an interruption
+            part.save()
+            raise KeyboardInterrupt
+        return train_epoch(t_start)
+
+    part._train_epoch = interrupted_after_the_third
+    with pytest.raises(KeyboardInterrupt):
+        part.run()
+    resumed = _trainer(data, tmp_path / "c.pt", max_epochs=2, final_guide_epochs=2, freeze_transition_epochs=0, resume=True)
+    assert resumed.epoch == 3 and resumed.joint_end == {"epoch": 2, "reason": "max_epochs (2) reached"}
+    resumed.run()
+    assert [h["heldout_elbo_per_step"] for h in resumed.history] == [h["heldout_elbo_per_step"] for h in straight.history]
+    with pytest.raises(ValueError, match="final_guide_epochs must be >= 0"):
+        TrainConfig(final_guide_epochs=-1)
+    with pytest.raises(ValueError, match="final_guide_epochs needs a mode that trains the guide"):
+        TrainConfig(final_guide_epochs=1, mode="rewards-only")
+
+
 def test_a_guide_on_the_models_move_trains_and_resumes(data, tmp_path):
     """--guide-move model: SVI improves the ELBO with the transition learning (through the model's own
     sites), and the checkpoint reloads with the guide bound to its model; old checkpoints keep their move."""

@@ -84,6 +84,10 @@ class TrainConfig:
     beta2: float = 0.999
     clip_norm: float = 10.0  # ClippedAdam's gradient-norm clip; 0: plain Adam, no clipping
     lr_decay: float = 1.0  # ClippedAdam's per-step learning-rate decay
+    # the model's own per-step decay on top of lr_decay (ClippedAdam's lrd; the guide's step keeps
+    # lr_decay alone), so joint training ends with a settling model the guide can catch up with
+    # (docs/findings.md#the-teachers-weight-and-a-settling-model)
+    model_lr_decay: float = 1.0
     weight_decay: float = 0.0
     # epochs with every log-variance clamped (see ModelConfig.clamp_mode). None: by the start, as
     # resolve_schedule says (the paper's 1,000 after a random start; none after a grid-em one)
@@ -100,6 +104,11 @@ class TrainConfig:
     # epochs at the start with the whole model held, only the guide learning. None: none (joint
     # training from the first epoch; docs/findings.md#does-joint-svi-keep-the-model)
     freeze_model_epochs: int | None = None
+    # epochs after joint training stops (by max_epochs, the step limit, patience or the time budget)
+    # with the model held and the guide alone learning by the run's objective, so that it catches up
+    # with the model it ends with (docs/findings.md#a-final-phase-of-the-guide-alone). 0: none, the run
+    # ends in joint training
+    final_guide_epochs: int = 0
     # epochs at the start with the observation and reward means held (their nets' hidden layers and
     # the mean rows of their last layers), while their variances, the transition and the guide learn.
     # 0: off. Measured (docs/findings.md#holding-the-maps): held throughout, joint SVI kept every
@@ -220,13 +229,19 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0 or None (by the start), got {getattr(self, name)}")
         if self.max_steps is not None and self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0 or None (by the mode), got {self.max_steps}")
-        for name in ("reward_redraw_steps", "reward_redraw_after", "divergence_epochs", "divergence_tolerance", "freeze_transition_epochs", "hold_maps_epochs", "exact_states_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+        for name in ("reward_redraw_steps", "reward_redraw_after", "divergence_epochs", "divergence_tolerance", "freeze_transition_epochs", "final_guide_epochs", "hold_maps_epochs", "exact_states_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.temper_start <= 1:
             raise ValueError(f"temper_start must be in (0, 1], got {self.temper_start}")
         if self.lr is not None and not self.lr > 0:
             raise ValueError(f"lr must be > 0 or None (by the start), got {self.lr}")
+        if not 0 < self.model_lr_decay <= 1:
+            raise ValueError(f"model_lr_decay must be in (0, 1] (a per-step factor), got {self.model_lr_decay}")
+        if self.model_lr_decay != 1 and not self.clip_norm > 0:
+            raise ValueError("model_lr_decay needs clip_norm > 0 (the decay is ClippedAdam's; plain Adam has none)")
+        if self.final_guide_epochs and self.mode == "rewards-only":
+            raise ValueError("final_guide_epochs needs a mode that trains the guide (Rewards-Only holds it)")
         if self.guide_lr is not None and not self.guide_lr > 0:
             raise ValueError(f"guide_lr must be > 0 or None (the model's lr), got {self.guide_lr}")
         if not 0 < self.holdout_fraction < 1:
@@ -283,6 +298,8 @@ class Schedule:
     annealing_epochs: int
     lr: float
     guide_lr: float | None = None  # None: lr
+    model_lr_decay: float = 1.0  # the model's step times this after every step (TrainConfig.model_lr_decay)
+    final_guide_epochs: int = 0  # epochs of the guide alone after joint training stops (TrainConfig.final_guide_epochs)
     maps_held_until: int = 0  # the observation and reward means (TrainConfig.hold_maps_epochs)
     exact_states_until: int = 0  # the model's gradient at exact posterior paths (TrainConfig.exact_states_epochs)
     exact_throughout: bool = False  # ... in every epoch (TrainConfig.model_states "exact")
@@ -307,7 +324,9 @@ class Schedule:
         return (f"model held: {span(self.model_held_until)}; transition held: {span(self.transition_held_until)}; {optional}"
                 f"variances clamped: {span(self.clamp_until)}; transition's variance clamped: {span(self.transition_clamp_until)}; "
                 f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch; lr {self.lr:g}"
-                + ("" if self.guide_lr is None else f", the guide's {self.guide_lr:g}"))
+                + ("" if self.guide_lr is None else f", the guide's {self.guide_lr:g}")
+                + ("" if self.model_lr_decay == 1 else f"; the model's lr times {self.model_lr_decay:g} a step ({self.model_lr_decay ** 400:.2g} by step 400)")
+                + ("" if not self.final_guide_epochs else f"; then {self.final_guide_epochs} epochs of the guide alone, the model held"))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -330,6 +349,8 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
         annealing_epochs=pick(config.annealing_epochs, 0, 20),
         lr=pick(config.lr, 3e-4, 3e-3),
         guide_lr=config.guide_lr,
+        model_lr_decay=config.model_lr_decay,
+        final_guide_epochs=config.final_guide_epochs,
         maps_held_until=config.hold_maps_epochs,
         exact_states_until=config.exact_states_epochs,
         exact_throughout=config.model_states == "exact",
@@ -572,6 +593,7 @@ class Trainer:
         self.init_report = None
         self.falling_epochs = 0
         self.saved_exact = None  # the exact held-out log-likelihood at the last checkpoint (1-D latents)
+        self.joint_end = None  # {"epoch", "reason"}: where and why joint training stopped, if a phase of the guide alone follows
 
     # ---- pieces -----------------------------------------------------------------------------
     def _svi_seconds(self) -> float:
@@ -599,14 +621,17 @@ class Trainer:
         self.elapsed_s = self.init_report["seconds_total"] = time.perf_counter() - t0
 
     def _make_optim(self):
-        """Pyro's ClippedAdam (plain Adam with ``clip_norm`` 0) with the configured settings."""
-        c = self.config
-        args = {"lr": self.schedule.lr, "betas": (c.beta1, c.beta2), "weight_decay": c.weight_decay}
+        """Pyro's ClippedAdam (plain Adam with ``clip_norm`` 0) with the configured settings; per
+        parameter, the guide's (pyro.module "delip_guide") at its own step size and the model's with
+        its own decay."""
+        c, sch = self.config, self.schedule
+        args = {"lr": sch.lr, "betas": (c.beta1, c.beta2), "weight_decay": c.weight_decay}
         if c.clip_norm > 0:
             args = dict(args, clip_norm=c.clip_norm, lrd=c.lr_decay)
-        guide_lr = self.schedule.guide_lr
-        # per parameter: the guide's (pyro.module "delip_guide") at its own step size
-        per_param = args if guide_lr is None else (lambda name: dict(args, lr=guide_lr) if name.startswith("delip_guide") else args)
+        guide_args = args if sch.guide_lr is None else dict(args, lr=sch.guide_lr)
+        model_args = args if sch.model_lr_decay == 1 else dict(args, lrd=c.lr_decay * sch.model_lr_decay)
+        per_param = args if guide_args is args and model_args is args else (
+            lambda name: guide_args if name.startswith("delip_guide") else model_args)
         return ClippedAdam(per_param) if c.clip_norm > 0 else Adam(per_param)
 
     def _make_svi(self):
@@ -759,6 +784,9 @@ class Trainer:
         at the start; a prior that is not learned stays fixed throughout."""
         if self.config.mode == "rewards-only":
             return
+        if self.joint_end is not None:  # the final phase of the guide alone
+            self.model.requires_grad_(False)
+            return
         model_on = epoch >= self.schedule.model_held_until
         self._maps_held = epoch < self.schedule.maps_held_until
         last = {f"{net}.{len(getattr(self.model, net)) - 1}." for net in ("observation", "reward")}
@@ -813,6 +841,7 @@ class Trainer:
             "schedule": self.schedule.to_dict(),
             "falling_epochs": self.falling_epochs,
             "saved_exact": self.saved_exact,
+            "joint_end": self.joint_end,
             # Rewards-Only at the posterior: the paths in use (drawn under the reward net of their step)
             "posterior_paths": None if self.path_guide is None else {
                 "train": self.path_guide.paths.cpu(), "heldout": self.heldout_paths.cpu(), "step": self.paths_step},
@@ -842,6 +871,7 @@ class Trainer:
         self.sampler.load_state_dict(ck["sampler"])
         self.init_report = ck.get("init_report")
         self.falling_epochs, self.saved_exact = ck.get("falling_epochs", 0), ck.get("saved_exact")
+        self.joint_end = ck.get("joint_end")
         paths = ck.get("posterior_paths")
         if self.path_guide is not None and paths is not None:
             self.path_guide = PathGuide(paths["train"].to(self.device))
@@ -870,20 +900,15 @@ class Trainer:
         if self.config.elbo == "jit":  # a compiled loss holds the names of the param store it was traced with
             self.svi = self._make_svi()
         try:
-            while self.epoch < max_epochs:
+            while not self._stopped(max_epochs):
                 row = self._train_epoch(t_start)
                 self._maybe_redraw_paths()
                 self._record(row, fresh_log)
                 fresh_log = False
                 self._update_bar(bar, row)
                 self._check_divergence()
-                self.stop_reason = self._stop_reason()
-                if self.stop_reason or (self.epoch % self.config.checkpoint_every == 0 and not self.falling_epochs):
+                if self.epoch % self.config.checkpoint_every == 0 and not self.falling_epochs:
                     self.save()
-                if self.stop_reason:
-                    break
-            else:
-                self.stop_reason = f"max_epochs ({max_epochs}) reached"
             self.save()
         finally:
             if bar is not None:
@@ -961,7 +986,7 @@ class Trainer:
             "exact_heldout_per_step": exact,
             "clamped": self.epoch - 1 < self.schedule.clamp_until,
             "transition_clamped": self.epoch - 1 < self.schedule.transition_clamp_until,
-            "model_trained": self.epoch - 1 >= self.schedule.model_held_until,
+            "model_trained": self.epoch - 1 >= self.schedule.model_held_until and self.joint_end is None,
             # where the model's gradient took its states, and by what the guide learned, this epoch
             "model_states": "exact" if self._svi_exact else ("posterior paths" if self.path_guide is not None else "guide"),
             "guide_learns": ({"paths": "exact paths", "elbo": "elbo", "both": "elbo and exact paths"}[c.exact_guide] if self._svi_exact
@@ -1009,6 +1034,23 @@ class Trainer:
         self.history.append(row)
         self._log(row, fresh_log)
 
+    def _stopped(self, max_epochs: int) -> bool:
+        """Whether training is over (``stop_reason`` says why). Where joint training stops and
+        ``final_guide_epochs`` follow, the guide alone trains for those epochs first."""
+        n = self.config.final_guide_epochs
+        if self.joint_end is None:
+            reason = f"max_epochs ({max_epochs}) reached" if self.epoch >= max_epochs else self._stop_reason()
+            if reason is None:
+                return False
+            if not n:
+                self.stop_reason = reason
+                return True
+            self.joint_end = {"epoch": self.epoch, "reason": reason}
+        if self.epoch < self.joint_end["epoch"] + n:
+            return False
+        self.stop_reason = f"{self.joint_end['reason']}; then {n} epochs of the guide alone"
+        return True
+
     def _stop_reason(self) -> str | None:
         """Why training stops after this epoch (the step limit, convergence, the time budget), or None."""
         c = self.config
@@ -1030,6 +1072,8 @@ class Trainer:
         self._bar_epochs = max_epochs
         if c.step_limit():
             self._bar_epochs = min(max_epochs, self.epoch + max(0, math.ceil((c.step_limit() - self.step) / max(1, len(self.sampler)))))
+        # the guide's final epochs follow joint training's (counted from where it stopped, if it has)
+        self._bar_epochs = (self._bar_epochs if self.joint_end is None else self.joint_end["epoch"]) + c.final_guide_epochs
         return tqdm(total=self._bar_epochs, initial=self.epoch, unit="epoch", dynamic_ncols=True)
 
     def _update_bar(self, bar, row: dict) -> None:
@@ -1039,7 +1083,7 @@ class Trainer:
         if self.config.time_budget_s and self.epoch > 0:
             per_epoch = max(self._svi_seconds(), 1e-9) / self.epoch  # the start's minutes are not an epoch's
             left = math.ceil(max(0.0, self.config.time_budget_s - self.elapsed_s) / per_epoch)
-            bar.total = min(self._bar_epochs, self.epoch + left)
+            bar.total = min(self._bar_epochs, self.epoch + left + self.config.final_guide_epochs)
         bar.update(1)
         exact = {} if row.get("exact_heldout_per_step") is None else {"exact": f"{row['exact_heldout_per_step']:.3f}"}
         bar.set_postfix(train=f"{row['train_elbo_per_step']:.3f}", heldout=f"{row['heldout_elbo_per_step']:.3f}", **exact,
