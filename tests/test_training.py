@@ -532,6 +532,14 @@ def test_final_guide_epochs_hold_the_model_after_joint_training_and_resume_in_th
         TrainConfig(final_guide_epochs=1, mode="rewards-only")
 
 
+def test_a_spent_time_budget_still_trains_one_epoch_then_stops(data, tmp_path):
+    """The start counts against --time-budget-s; a start that took all of it still leaves one SVI epoch."""
+    tr = _trainer(data, tmp_path / "m.pt", max_epochs=5, max_steps=0, time_budget_s=1.0)
+    tr.elapsed_s = 2.0  # as if the start had taken 2 s
+    tr.run()
+    assert tr.epoch == 1 and tr.stop_reason == "time budget of 1 s reached"
+
+
 def test_a_guide_on_the_models_move_trains_and_resumes(data, tmp_path):
     """--guide-move model: SVI improves the ELBO with the transition learning (through the model's own
     sites), and the checkpoint reloads with the guide bound to its model; old checkpoints keep their move."""

@@ -900,7 +900,9 @@ class Trainer:
         if self.config.elbo == "jit":  # a compiled loss holds the names of the param store it was traced with
             self.svi = self._make_svi()
         try:
-            while not self._stopped(max_epochs):
+            first = True  # a run always trains one epoch, however much of the time budget the start took
+            while not self._stopped(max_epochs, budget=not first):
+                first = False
                 row = self._train_epoch(t_start)
                 self._maybe_redraw_paths()
                 self._record(row, fresh_log)
@@ -1034,12 +1036,13 @@ class Trainer:
         self.history.append(row)
         self._log(row, fresh_log)
 
-    def _stopped(self, max_epochs: int) -> bool:
-        """Whether training is over (``stop_reason`` says why). Where joint training stops and
-        ``final_guide_epochs`` follow, the guide alone trains for those epochs first."""
+    def _stopped(self, max_epochs: int, budget: bool = True) -> bool:
+        """Whether training is over (``stop_reason`` says why; ``budget``: whether the time budget
+        counts yet). Where joint training stops and ``final_guide_epochs`` follow, the guide alone
+        trains for those epochs first."""
         n = self.config.final_guide_epochs
         if self.joint_end is None:
-            reason = f"max_epochs ({max_epochs}) reached" if self.epoch >= max_epochs else self._stop_reason()
+            reason = f"max_epochs ({max_epochs}) reached" if self.epoch >= max_epochs else self._stop_reason(budget)
             if reason is None:
                 return False
             if not n:
@@ -1051,14 +1054,15 @@ class Trainer:
         self.stop_reason = f"{self.joint_end['reason']}; then {n} epochs of the guide alone"
         return True
 
-    def _stop_reason(self) -> str | None:
-        """Why training stops after this epoch (the step limit, convergence, the time budget), or None."""
+    def _stop_reason(self, budget: bool = True) -> str | None:
+        """Why training stops after this epoch (the step limit, convergence, the time budget if
+        ``budget``), or None."""
         c = self.config
         if c.step_limit() and self.step >= c.step_limit():
             return f"max_steps ({c.step_limit()}) reached"
         if c.patience and self.stale_epochs >= c.patience:
             return f"converged: held-out ELBO did not improve for {c.patience} epochs"
-        if c.time_budget_s and self.elapsed_s >= c.time_budget_s:
+        if budget and c.time_budget_s and self.elapsed_s >= c.time_budget_s:
             return f"time budget of {c.time_budget_s:.0f} s reached"
         return None
 
