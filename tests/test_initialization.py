@@ -12,7 +12,7 @@ from delip_pyro.inference.guide import GuideConfig
 from delip_pyro.inference.init.grid_em import GridEMConfig, GridFit, LandmarkWarning
 from delip_pyro.inference.init.start import InitConfig, InitializationError, exact_targets, fit_box, regress_maps, set_transition
 from delip_pyro.inference.model import DelipModel, ModelConfig
-from delip_pyro.inference.training import TrainConfig, Trainer
+from delip_pyro.inference.training import AUTO_FINAL_GUIDE_EPOCHS, TrainConfig, Trainer
 
 
 def _true_fit(env) -> GridFit:
@@ -149,7 +149,8 @@ def _trainer(data, path, **kw):
 
 def test_trainer_starts_from_the_grid_fit_and_resumes_without_refitting(data, tmp_path):
     path = tmp_path / "m.pt"
-    tr = _trainer(data, path)
+    joint = {"final_guide_epochs": 0}  # a run that ends in joint training, so a resume can train it further
+    tr = _trainer(data, path, train=joint)
     report = tr.init_report
     assert report["method"] == "grid-em" and report["episodes"] == 400 and report["landmark_distance"] is not None
     # the landmarks were found in the data: the two wall signals
@@ -163,10 +164,10 @@ def test_trainer_starts_from_the_grid_fit_and_resumes_without_refitting(data, tm
     ck = load_checkpoint(path, "delip-model")
     assert ck["init_report"] == report and ck["init_config"]["method"] == "grid-em" and ck["grid_config"]["iters"] == 4
     assert ck["metadata"]["init"]["episodes"] == 400
-    resumed = _trainer(data, path, resume=True, max_epochs=2)
+    resumed = _trainer(data, path, resume=True, max_epochs=2, train=joint)
     assert resumed.init_report == report and resumed.init_config == FAST_INIT and resumed.grid_config == FAST_GRID
     resumed.run()
-    fresh = _trainer(data, tmp_path / "again.pt", max_epochs=2)  # same seed, same start, same run
+    fresh = _trainer(data, tmp_path / "again.pt", max_epochs=2, train=joint)  # same seed, same start, same run
     fresh.run()
     assert fresh.history[-1]["heldout_elbo_per_step"] == pytest.approx(resumed.history[-1]["heldout_elbo_per_step"], rel=1e-5)
 
@@ -191,6 +192,9 @@ def test_pretraining_without_rewards_starts_from_the_grid_fit(data, tmp_path):
     tr = _trainer(data.without_rewards(), tmp_path / "p.pt", train={"mode": "pretrain"})
     assert tr.init_report["reward_rmse"] is None
     tr.run()
+    # after a grid-em start the default ends with its final epochs of the guide alone
+    assert [h["model_trained"] for h in tr.history] == [True] + [False] * AUTO_FINAL_GUIDE_EPOCHS
+    assert tr.stop_reason == f"max_epochs (1) reached; then {AUTO_FINAL_GUIDE_EPOCHS} epochs of the guide alone"
 
 
 def test_named_landmarks_too_rarely_seen_leave_the_start_unanchored_and_say_so(tmp_path):

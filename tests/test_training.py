@@ -495,7 +495,7 @@ def test_final_guide_epochs_hold_the_model_after_joint_training_and_resume_in_th
     as joint training left it); the log and the checkpoint say which epochs trained what; a resume mid-phase
     continues it identically, and a finished run's checkpoint resumed with the option adds the phase."""
     straight = _trainer(data, tmp_path / "a.pt", max_epochs=2, final_guide_epochs=2, freeze_transition_epochs=0)
-    assert "then 2 epochs of the guide alone, the model held" in straight.schedule.describe()
+    assert "then 2 epochs of the guide alone, the model held, by its ELBO" in straight.schedule.describe()
     straight.run()
     assert straight.epoch == 4 and [h["model_trained"] for h in straight.history] == [True, True, False, False]
     assert straight.stop_reason == "max_epochs (2) reached; then 2 epochs of the guide alone"
@@ -507,6 +507,10 @@ def test_final_guide_epochs_hold_the_model_after_joint_training_and_resume_in_th
     for name in b["model_state"]:  # the final phase left the model where joint training did
         assert torch.equal(ck["model_state"][name], b["model_state"][name]), name
     assert any(not torch.equal(ck["guide_state"][n], b["guide_state"][n]) for n in b["guide_state"])
+    more = _trainer(data, tmp_path / "a.pt", max_epochs=3, final_guide_epochs=2, freeze_transition_epochs=0, resume=True)
+    with pytest.raises(TrainingError, match="joint training stopped at epoch 2 .* --max-epochs 3 cannot extend it"):
+        more.run()  # joint training cannot go on from the final epochs; refused before any work
+    assert load_checkpoint(tmp_path / "a.pt")["epoch"] == 4
     later = _trainer(data, tmp_path / "b.pt", max_epochs=2, final_guide_epochs=1, freeze_transition_epochs=0, resume=True)
     later.run()  # the finished joint run, resumed with the option: one epoch of the guide alone
     assert later.epoch == 3 and later.history[-1]["model_trained"] is False
@@ -526,10 +530,54 @@ def test_final_guide_epochs_hold_the_model_after_joint_training_and_resume_in_th
     assert resumed.epoch == 3 and resumed.joint_end == {"epoch": 2, "reason": "max_epochs (2) reached"}
     resumed.run()
     assert [h["heldout_elbo_per_step"] for h in resumed.history] == [h["heldout_elbo_per_step"] for h in straight.history]
-    with pytest.raises(ValueError, match="final_guide_epochs must be >= 0"):
-        TrainConfig(final_guide_epochs=-1)
     with pytest.raises(ValueError, match="final_guide_epochs needs a mode that trains the guide"):
         TrainConfig(final_guide_epochs=1, mode="rewards-only")
+
+
+def test_the_final_phase_learns_by_the_elbo_alone_unless_its_teacher_weight_is_set(data, tmp_path):
+    """--final-teacher-weight: the exact messages' weight in the final epochs (0 by default: the ELBO
+    alone, no messages recomputed), whatever the joint epochs' teacher weight."""
+    runs = {}
+    for final in (0.0, 0.5):
+        tr = _trainer(data, tmp_path / f"f{final}.pt", max_epochs=1, final_guide_epochs=1, teacher_weight=0.5, final_teacher_weight=final,
+                      teacher_episodes=20, freeze_transition_epochs=0)
+        refreshed = []
+        refresh = tr._refresh_teacher
+        tr._refresh_teacher = lambda: (refreshed.append(tr.epoch), refresh())[1]
+        tr.run()
+        runs[final] = tr
+        assert [h["guide_learns"] for h in tr.history] == ["elbo and exact messages", "elbo and exact messages" if final else "elbo"]
+        assert refreshed == ([0, 1] if final else [0])
+    assert runs[0.0].history[0]["heldout_elbo_per_step"] == runs[0.5].history[0]["heldout_elbo_per_step"]  # the same joint epoch
+    assert runs[0.0].history[1]["heldout_elbo_per_step"] != runs[0.5].history[1]["heldout_elbo_per_step"]
+    assert "by its ELBO and the exact messages (weight 0.5)" in runs[0.5].schedule.describe()
+    for bad, match in (({"final_teacher_weight": -1.0}, "final_teacher_weight must be >= 0"),
+                       ({"final_teacher_weight": 0.3, "final_guide_epochs": 0}, "final_teacher_weight > 0 needs final_guide_epochs > 0"),
+                       ({"final_teacher_weight": 0.3, "final_guide_epochs": 1, "elbo": "iwae"}, "final_teacher_weight > 0 needs elbo 'trace'")):
+        with pytest.raises(ValueError, match=match):
+            TrainConfig(**bad)
+    with pytest.raises(TrainingError, match="final_guide_epochs auto gives none here"):  # after a random start
+        _trainer(data, tmp_path / "none.pt", final_teacher_weight=0.3)
+    assert not (tmp_path / "none.pt").exists()
+
+
+def test_the_final_phase_is_on_by_default_where_it_was_measured():
+    """final_guide_epochs None: AUTO_FINAL_GUIDE_EPOCHS after a grid-em start where the teacher applies
+    (a 1-D latent, the smoother guide, the ELBO training it); none elsewhere; a resumed run keeps its own."""
+    from delip_pyro.inference.training import AUTO_FINAL_GUIDE_EPOCHS
+
+    auto = TrainConfig()
+    assert auto.final_guide_epochs is None and AUTO_FINAL_GUIDE_EPOCHS > 0
+    assert auto.resolved(1, "smoother").final_guide_epochs == AUTO_FINAL_GUIDE_EPOCHS
+    assert TrainConfig(mode="pretrain").resolved(1, "smoother").final_guide_epochs == AUTO_FINAL_GUIDE_EPOCHS
+    for other in (auto.resolved(1, "smoother", grid_start=False), auto.resolved(2, "smoother"), auto.resolved(1, "residual"),
+                  TrainConfig(mode="rewards-only").resolved(1, "smoother"), TrainConfig(guide_objective="sleep").resolved(1, "smoother")):
+        assert other.final_guide_epochs == 0
+    assert auto.resolved(1, "smoother", saved={"final_guide_epochs": 0}).final_guide_epochs == 0  # a run from before the default
+    assert auto.resolved(1, "smoother", saved={}).final_guide_epochs == 0
+    assert TrainConfig(final_guide_epochs=2).resolved(1, "smoother", saved={"final_guide_epochs": 0}).final_guide_epochs == 2
+    with pytest.raises(ValueError, match="final_guide_epochs must be >= 0 or None"):
+        TrainConfig(final_guide_epochs=-1)
 
 
 def test_a_spent_time_budget_still_trains_one_epoch_then_stops(data, tmp_path):

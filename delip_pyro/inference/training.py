@@ -105,10 +105,14 @@ class TrainConfig:
     # training from the first epoch; docs/findings.md#does-joint-svi-keep-the-model)
     freeze_model_epochs: int | None = None
     # epochs after joint training stops (by max_epochs, the step limit, patience or the time budget)
-    # with the model held and the guide alone learning by the run's objective, so that it catches up
-    # with the model it ends with (docs/findings.md#a-final-phase-of-the-guide-alone). 0: none, the run
-    # ends in joint training
-    final_guide_epochs: int = 0
+    # with the model held and the guide alone learning, so that it catches up with the model it ends
+    # with (docs/findings.md#a-final-phase-of-the-guide-alone). None ("auto"): AUTO_FINAL_GUIDE_EPOCHS (2)
+    # after a grid-em start where the teacher applies (what was measured), else 0; a resumed run keeps
+    # its own. 0: none, the run ends in joint training
+    final_guide_epochs: int | None = None
+    # the exact messages' weight beside the ELBO in those epochs; 0, the guide by its ELBO alone, left
+    # the narrowest gap (docs/findings.md#a-final-phase-of-the-guide-alone)
+    final_teacher_weight: float = 0.0
     # epochs at the start with the observation and reward means held (their nets' hidden layers and
     # the mean rows of their last layers), while their variances, the transition and the guide learn.
     # 0: off. Measured (docs/findings.md#holding-the-maps): held throughout, joint SVI kept every
@@ -224,12 +228,12 @@ class TrainConfig:
         for name in ("max_epochs", "batch_size", "n_bins", "checkpoint_every", "num_threads", "eval_episodes", "reward_paths", "iwae_particles"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("freeze_model_epochs", "clamp_epochs", "transition_clamp_epochs", "annealing_epochs"):
+        for name in ("freeze_model_epochs", "clamp_epochs", "transition_clamp_epochs", "annealing_epochs", "final_guide_epochs"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 or None (by the start), got {getattr(self, name)}")
         if self.max_steps is not None and self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0 or None (by the mode), got {self.max_steps}")
-        for name in ("reward_redraw_steps", "reward_redraw_after", "divergence_epochs", "divergence_tolerance", "freeze_transition_epochs", "final_guide_epochs", "hold_maps_epochs", "exact_states_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
+        for name in ("reward_redraw_steps", "reward_redraw_after", "divergence_epochs", "divergence_tolerance", "freeze_transition_epochs", "hold_maps_epochs", "exact_states_epochs", "temper_epochs", "patience", "time_budget_s", "clip_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.temper_start <= 1:
@@ -242,6 +246,12 @@ class TrainConfig:
             raise ValueError("model_lr_decay needs clip_norm > 0 (the decay is ClippedAdam's; plain Adam has none)")
         if self.final_guide_epochs and self.mode == "rewards-only":
             raise ValueError("final_guide_epochs needs a mode that trains the guide (Rewards-Only holds it)")
+        if self.final_teacher_weight < 0:
+            raise ValueError(f"final_teacher_weight must be >= 0, got {self.final_teacher_weight}")
+        if self.final_teacher_weight and self.final_guide_epochs == 0:
+            raise ValueError("final_teacher_weight > 0 needs final_guide_epochs > 0 (it is the weight in those epochs)")
+        if self.final_teacher_weight and not self._elbo_trains_the_guide():
+            raise ValueError("final_teacher_weight > 0 needs elbo 'trace', guide_objective 'elbo', model_states 'guide' and a mode that trains the guide")
         if self.guide_lr is not None and not self.guide_lr > 0:
             raise ValueError(f"guide_lr must be > 0 or None (the model's lr), got {self.guide_lr}")
         if not 0 < self.holdout_fraction < 1:
@@ -259,14 +269,21 @@ class TrainConfig:
         guide (its messages), and the ELBO training the guide at its own states in every epoch."""
         return latent_dim == 1 and combiner == "smoother" and self._elbo_trains_the_guide() and not self.exact_states_epochs
 
-    def resolved(self, latent_dim: int, combiner: str, saved: dict | None = None) -> "TrainConfig":
-        """This configuration with ``teacher_weight=None`` made concrete: a resumed run's ``saved``
-        value, else AUTO_TEACHER_WEIGHT where :meth:`teacher_applies`, else 0."""
-        if self.teacher_weight is not None:
-            return self
-        if saved is not None:
-            return replace(self, teacher_weight=float(saved.get("teacher_weight") or 0.0))
-        return replace(self, teacher_weight=AUTO_TEACHER_WEIGHT if self.teacher_applies(latent_dim, combiner) else 0.0)
+    def resolved(self, latent_dim: int, combiner: str, saved: dict | None = None, grid_start: bool = True) -> "TrainConfig":
+        """This configuration with ``teacher_weight`` and ``final_guide_epochs`` None made concrete: a
+        resumed run's ``saved`` values, else where :meth:`teacher_applies` AUTO_TEACHER_WEIGHT and
+        (after a grid-em start, ``grid_start``) AUTO_FINAL_GUIDE_EPOCHS, else 0."""
+        out, applies = self, self.teacher_applies(latent_dim, combiner)
+        if out.teacher_weight is None:
+            weight = float(saved.get("teacher_weight") or 0.0) if saved is not None else AUTO_TEACHER_WEIGHT if applies else 0.0
+            out = replace(out, teacher_weight=weight)
+        if out.final_guide_epochs is None:
+            n = int(saved.get("final_guide_epochs") or 0) if saved is not None else AUTO_FINAL_GUIDE_EPOCHS if applies and grid_start else 0
+            if not n and self.final_teacher_weight:
+                raise ValueError("final_teacher_weight > 0 needs final epochs of the guide alone, and final_guide_epochs auto gives none "
+                                 "here (only after a grid-em start where the teacher applies): pass --final-guide-epochs N")
+            out = replace(out, final_guide_epochs=n)
+        return out
 
     def step_limit(self) -> int:
         """``max_steps`` made concrete: by the mode when None (800 SVI steps for Rewards-Only, 400 otherwise); 0: none."""
@@ -300,6 +317,7 @@ class Schedule:
     guide_lr: float | None = None  # None: lr
     model_lr_decay: float = 1.0  # the model's step times this after every step (TrainConfig.model_lr_decay)
     final_guide_epochs: int = 0  # epochs of the guide alone after joint training stops (TrainConfig.final_guide_epochs)
+    final_teacher_weight: float = 0.0  # the exact messages' weight in those epochs (TrainConfig.final_teacher_weight)
     maps_held_until: int = 0  # the observation and reward means (TrainConfig.hold_maps_epochs)
     exact_states_until: int = 0  # the model's gradient at exact posterior paths (TrainConfig.exact_states_epochs)
     exact_throughout: bool = False  # ... in every epoch (TrainConfig.model_states "exact")
@@ -326,7 +344,8 @@ class Schedule:
                 f"KL annealing: {span(self.annealing_epochs)}; the guide trains in every epoch; lr {self.lr:g}"
                 + ("" if self.guide_lr is None else f", the guide's {self.guide_lr:g}")
                 + ("" if self.model_lr_decay == 1 else f"; the model's lr times {self.model_lr_decay:g} a step ({self.model_lr_decay ** 400:.2g} by step 400)")
-                + ("" if not self.final_guide_epochs else f"; then {self.final_guide_epochs} epochs of the guide alone, the model held"))
+                + ("" if not self.final_guide_epochs else f"; then {self.final_guide_epochs} epoch{'' if self.final_guide_epochs == 1 else 's'} of the guide alone, the model held, "
+                   + ("by its ELBO" if not self.final_teacher_weight else f"by its ELBO and the exact messages (weight {self.final_teacher_weight:g})")))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -350,7 +369,8 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
         lr=pick(config.lr, 3e-4, 3e-3),
         guide_lr=config.guide_lr,
         model_lr_decay=config.model_lr_decay,
-        final_guide_epochs=config.final_guide_epochs,
+        final_guide_epochs=config.final_guide_epochs or 0,  # None (auto) is resolved by TrainConfig.resolved
+        final_teacher_weight=config.final_teacher_weight,
         maps_held_until=config.hold_maps_epochs,
         exact_states_until=config.exact_states_epochs,
         exact_throughout=config.model_states == "exact",
@@ -363,6 +383,9 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
 # the exact messages' weight when teacher_weight is None and the teacher applies
 # (docs/findings.md#the-bilstms-size-and-the-sleep-term)
 AUTO_TEACHER_WEIGHT = 0.3
+# the final epochs of the guide alone when final_guide_epochs is None, after a grid-em start where the
+# teacher applies (docs/findings.md#a-final-phase-of-the-guide-alone)
+AUTO_FINAL_GUIDE_EPOCHS = 2
 # what Rewards-Only may change: the rewards (where the goal is and what it and the walls pay)
 REWARD_FIELDS = ("goal_door", "goal_reward", "wall_penalty", "horizon", "gamma")
 
@@ -497,19 +520,23 @@ class Trainer:
             raise TrainingError(f"--guide-start-gradient regions needs --elbo trace (Trace_ELBO reads its score function), got {self.config.elbo!r}")
         if (self.config.model_states == "exact" or self.config.exact_states_epochs) and model_config.latent_dim != 1:
             raise TrainingError("--model-states exact and --exact-states-epochs need a 1-D latent (an exact grid posterior)")
-        self.config = self.config.resolved(model_config.latent_dim, guide_config.combiner,
-                                           saved=None if resumed is None else resumed.get("train_config", {}))
-        if self.config.teacher_weight and (model_config.latent_dim != 1 or guide_config.combiner != "smoother"):
-            raise TrainingError(f"--teacher-weight needs a 1-D latent (an exact grid posterior) and the smoother guide (its messages); "
-                                f"got latent dimension {model_config.latent_dim} and the {guide_config.combiner!r} combiner")
+        self.init_config, self.grid_config = init_config or InitConfig(), grid_config or GridEMConfig()
+        if self.config.mode == "rewards-only":  # the pretrained model is the start
+            self.init_config = InitConfig(method="random")
+        try:
+            self.config = self.config.resolved(model_config.latent_dim, guide_config.combiner, grid_start=self.init_config.method == "grid-em",
+                                               saved=None if resumed is None else resumed.get("train_config", {}))
+        except ValueError as e:
+            raise TrainingError(str(e)) from None
+        for name, weight in (("teacher-weight", self.config.teacher_weight), ("final-teacher-weight", self.config.final_teacher_weight)):
+            if weight and (model_config.latent_dim != 1 or guide_config.combiner != "smoother"):
+                raise TrainingError(f"--{name} needs a 1-D latent (an exact grid posterior) and the smoother guide (its messages); "
+                                    f"got latent dimension {model_config.latent_dim} and the {guide_config.combiner!r} combiner")
         try:
             guide_config = guide_config.resolved(model_config.latent_dim)
         except ValueError as e:
             raise TrainingError(f"--guide-{e}") from None
         self.model_config, self.guide_config = model_config, guide_config
-        self.init_config, self.grid_config = init_config or InitConfig(), grid_config or GridEMConfig()
-        if self.config.mode == "rewards-only":  # the pretrained model is the start
-            self.init_config = InitConfig(method="random")
         if self.init_config.exact_targets == "messages" and guide_config.combiner != "smoother":
             raise TrainingError(f"--init-exact-targets messages needs the smoother combiner (the {guide_config.combiner!r} guide has no message)")
         self.schedule = resolve_schedule(self.config, self.init_config.method)
@@ -637,20 +664,25 @@ class Trainer:
     def _make_svi(self):
         """SVI on the ELBO, or (``guide_objective`` sleep or both) the wake-sleep objective."""
         c = self.config
-        self._svi_exact = self._exact_phase()
+        self._svi_exact, self._svi_final = self._exact_phase(), self.joint_end is not None
         if self._svi_exact:
             guide_loss = {"paths": self._guide_path_loss, "elbo": self._guide_elbo_loss, "both": self._guide_both_loss}[c.exact_guide]
             # a guide loss that runs the model (its ELBO) is backpropagated into the guide's parameters only
             params = None if c.exact_guide == "paths" else self._guide_params
             return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, guide_loss, params)
-        if c.teacher_weight:
-            return auxiliary_svi(self._model_fn, self._guide_fn, self.optim, lambda act, n: self.teacher_loss(n), c.teacher_weight)
+        if self._teacher_weight_now():
+            return auxiliary_svi(self._model_fn, self._guide_fn, self.optim, lambda act, n: self.teacher_loss(n), self._teacher_weight_now())
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
             weight = c.sleep_weight if c.guide_objective == "both" else 1.0
             # sleep_loss is looked up at each step, so a replaced one takes effect
             return auxiliary_svi(self._model_fn, guide_fn, self.optim, lambda act, n: self.sleep_loss(act, n), weight)
         return elbo_svi(self._model_fn, self._guide_fn, self.optim, jit=c.elbo == "jit", iwae_particles=c.iwae_particles if c.elbo == "iwae" else 0)
+
+    def _teacher_weight_now(self) -> float:
+        """The exact messages' weight in this epoch: ``final_teacher_weight`` in the final epochs of the
+        guide alone, else ``teacher_weight``."""
+        return self.config.final_teacher_weight if self.joint_end is not None else self.config.teacher_weight
 
     def _exact_phase(self) -> bool:
         """Whether this epoch's model gradient is taken at exact posterior paths (``model_states`` "exact",
@@ -891,6 +923,7 @@ class Trainer:
         convergence; returns the run's summary."""
         max_epochs = self.config.max_epochs if max_epochs is None else max_epochs
         _check_finite_data(self.obs, self.act, self.rew)
+        self._check_joint_limits(max_epochs)
         fresh_log = self.epoch == 0
         t_start = time.perf_counter() - self.elapsed_s
         bar = self._progress_bar(max_epochs)
@@ -916,6 +949,21 @@ class Trainer:
             if bar is not None:
                 bar.close()
         return self._summary()
+
+    def _check_joint_limits(self, max_epochs: int) -> None:
+        """Refuse, before any work, a resumed run that asks for more joint epochs or steps than it
+        trained before its final epochs of the guide alone: joint training cannot go on from them."""
+        if self.joint_end is None:
+            return
+        end, reason = self.joint_end["epoch"], self.joint_end["reason"]
+        steps = next((h["step"] for h in self.history if h["epoch"] == end), None)
+        more = (f"--max-epochs {max_epochs}" if reason.startswith("max_epochs") and max_epochs > end else
+                f"--max-steps {self.config.step_limit()}" if reason.startswith("max_steps") and steps is not None and self.config.step_limit() > steps
+                else None)
+        if more:
+            raise TrainingError(f"{self.out}: joint training stopped at epoch {end} ({reason}) and the guide alone trained after it; "
+                                f"{more} cannot extend it from there. Train a new run with it, and give runs you mean to extend "
+                                "--final-guide-epochs 0 (the final epochs can be added later with --resume)")
 
     def _exact_heldout(self) -> float | None:
         """The model's exact log-likelihood per step on the episodes scored each epoch (1-D latents; else None)."""
@@ -950,11 +998,12 @@ class Trainer:
     def _train_epoch(self, t_start: float) -> dict:
         """One pass over the sampler's batches, then the held-out ELBO: the epoch's log row."""
         c = self.config
-        if self._exact_phase() != self._svi_exact:  # the exact-states epochs are over: the configured objective
+        # the exact-states epochs are over, or the final epochs of the guide alone begin: their objective
+        if self._exact_phase() != self._svi_exact or (self.joint_end is not None) != self._svi_final:
             self.svi = self._make_svi()
         self._set_clamp(self.epoch)
         self._set_frozen(self.epoch)
-        if c.teacher_weight:
+        if self._teacher_weight_now():
             self._refresh_teacher()
         ann = torch.tensor(self._annealing(self.epoch), device=self.device)
         temper = torch.tensor(self._temper(self.epoch), device=self.device)
@@ -992,7 +1041,7 @@ class Trainer:
             # where the model's gradient took its states, and by what the guide learned, this epoch
             "model_states": "exact" if self._svi_exact else ("posterior paths" if self.path_guide is not None else "guide"),
             "guide_learns": ({"paths": "exact paths", "elbo": "elbo", "both": "elbo and exact paths"}[c.exact_guide] if self._svi_exact
-                             else "held" if c.mode == "rewards-only" else "elbo and exact messages" if c.teacher_weight else c.guide_objective),
+                             else "held" if c.mode == "rewards-only" else "elbo and exact messages" if self._teacher_weight_now() else c.guide_objective),
             "annealing": float(ann),
             "likelihood_scale": float(temper),
             "elapsed_s": round(self.elapsed_s, 2),
@@ -1051,7 +1100,7 @@ class Trainer:
             self.joint_end = {"epoch": self.epoch, "reason": reason}
         if self.epoch < self.joint_end["epoch"] + n:
             return False
-        self.stop_reason = f"{self.joint_end['reason']}; then {n} epochs of the guide alone"
+        self.stop_reason = f"{self.joint_end['reason']}; then {n} epoch{'' if n == 1 else 's'} of the guide alone"
         return True
 
     def _stop_reason(self, budget: bool = True) -> str | None:
