@@ -662,7 +662,8 @@ class Trainer:
         return ClippedAdam(per_param) if c.clip_norm > 0 else Adam(per_param)
 
     def _make_svi(self):
-        """SVI on the ELBO, or (``guide_objective`` sleep or both) the wake-sleep objective."""
+        """SVI on the ELBO (beside the exact messages at this epoch's teacher weight), or
+        (``guide_objective`` sleep or both) the wake-sleep objective."""
         c = self.config
         self._svi_exact, self._svi_final = self._exact_phase(), self.joint_end is not None
         if self._svi_exact:
@@ -670,8 +671,9 @@ class Trainer:
             # a guide loss that runs the model (its ELBO) is backpropagated into the guide's parameters only
             params = None if c.exact_guide == "paths" else self._guide_params
             return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, guide_loss, params)
-        if self._teacher_weight_now():
-            return auxiliary_svi(self._model_fn, self._guide_fn, self.optim, lambda act, n: self.teacher_loss(n), self._teacher_weight_now())
+        teacher = self._teacher_weight_now()
+        if teacher:
+            return auxiliary_svi(self._model_fn, self._guide_fn, self.optim, lambda act, n: self.teacher_loss(n), teacher)
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
             weight = c.sleep_weight if c.guide_objective == "both" else 1.0
