@@ -238,7 +238,10 @@ def test_the_defaults_bound_a_run_and_say_so():
     assert config("--time-budget-s", "60") == TrainConfig(max_steps=0, time_budget_s=60.0)
     assert config("--max-steps", "7") == TrainConfig(max_steps=7)
     assert config("--max-epochs", "3", "--max-steps", "7").max_steps == 7
-    assert TrainConfig(max_steps=0, patience=0).stopping_rule().startswith("training stops at 10,000 epochs (override with")
+    assert TrainConfig(max_steps=0, patience=0, final_guide_epochs=0).stopping_rule().startswith("training stops at 10,000 epochs (override with")
+    assert "whichever comes first; then 2 epochs of the guide alone after a grid-em start (override with" in config().stopping_rule()
+    assert TrainConfig(max_steps=0, patience=0, final_guide_epochs=1).stopping_rule() == (
+        "training stops at 10,000 epochs; then 1 epoch of the guide alone (override with --max-epochs / --max-steps / --time-budget-s / --final-guide-epochs)")
 
 
 def test_train_command_prints_the_stopping_rule_first(data, tmp_path, capsys):
@@ -251,7 +254,8 @@ def test_train_command_prints_the_stopping_rule_first(data, tmp_path, capsys):
     out = capsys.readouterr().out
     first, _, summary = out.partition("\n")
     assert first == ("training stops at 4 SVI steps, 10,000 epochs or 100 epochs without a better held-out ELBO, "
-                     "whichever comes first (override with --max-epochs / --max-steps / --time-budget-s)")
+                     "whichever comes first; then 2 epochs of the guide alone after a grid-em start "
+                     "(override with --max-epochs / --max-steps / --time-budget-s / --final-guide-epochs)")
     assert '"stop_reason": "max_steps (4) reached"' in summary
 
 
@@ -532,6 +536,21 @@ def test_final_guide_epochs_hold_the_model_after_joint_training_and_resume_in_th
     assert [h["heldout_elbo_per_step"] for h in resumed.history] == [h["heldout_elbo_per_step"] for h in straight.history]
     with pytest.raises(ValueError, match="final_guide_epochs needs a mode that trains the guide"):
         TrainConfig(final_guide_epochs=1, mode="rewards-only")
+
+
+def test_a_larger_time_budget_cannot_extend_joint_training_after_the_final_epochs(data, tmp_path):
+    """Joint training stopped by its time budget, then the guide alone: a resume with a larger budget
+    (or none) is refused before any work, and one with the same budget has nothing left to train."""
+    first = _trainer(data, tmp_path / "t.pt", max_epochs=5, final_guide_epochs=1, time_budget_s=1e-3, freeze_transition_epochs=0)
+    first.run()
+    assert first.joint_end["reason"].startswith("time budget") and first.epoch == 2
+    for budget in (3600.0, 0.0):
+        more = _trainer(data, tmp_path / "t.pt", max_epochs=5, final_guide_epochs=1, time_budget_s=budget, freeze_transition_epochs=0, resume=True)
+        with pytest.raises(TrainingError, match=f"--time-budget-s {budget:g} cannot extend it"):
+            more.run()
+    same = _trainer(data, tmp_path / "t.pt", max_epochs=5, final_guide_epochs=1, time_budget_s=1e-3, freeze_transition_epochs=0, resume=True)
+    same.run()
+    assert same.epoch == 2 and load_checkpoint(tmp_path / "t.pt")["epoch"] == 2
 
 
 def test_the_final_phase_learns_by_the_elbo_alone_unless_its_teacher_weight_is_set(data, tmp_path):

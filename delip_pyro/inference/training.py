@@ -301,7 +301,11 @@ class TrainConfig:
         if self.patience:
             limits.append(f"{self.patience} epochs without a better held-out ELBO")
         rule = limits[0] if len(limits) == 1 else f"{', '.join(limits[:-1])} or {limits[-1]}, whichever comes first"
-        return f"training stops at {rule} (override with --max-epochs / --max-steps / --time-budget-s)"
+        n = self.final_guide_epochs
+        final = ("" if n == 0 else f"; then {AUTO_FINAL_GUIDE_EPOCHS if n is None else n} epoch{'' if n == 1 else 's'} of the guide alone"
+                 + (" after a grid-em start" if n is None else ""))
+        flags = "--max-epochs / --max-steps / --time-budget-s" + (" / --final-guide-epochs" if final else "")
+        return f"training stops at {rule}{final} (override with {flags})"
 
 
 @dataclass(frozen=True)
@@ -953,19 +957,31 @@ class Trainer:
         return self._summary()
 
     def _check_joint_limits(self, max_epochs: int) -> None:
-        """Refuse, before any work, a resumed run that asks for more joint epochs or steps than it
-        trained before its final epochs of the guide alone: joint training cannot go on from them."""
+        """Refuse, before any work, a resumed run whose limits would let joint training go on past
+        where it stopped before its final epochs of the guide alone: it cannot go on from them."""
         if self.joint_end is None:
             return
         end, reason = self.joint_end["epoch"], self.joint_end["reason"]
-        steps = next((h["step"] for h in self.history if h["epoch"] == end), None)
-        more = (f"--max-epochs {max_epochs}" if reason.startswith("max_epochs") and max_epochs > end else
-                f"--max-steps {self.config.step_limit()}" if reason.startswith("max_steps") and steps is not None and self.config.step_limit() > steps
-                else None)
+        more = self._joint_extension(max_epochs, end, reason)
         if more:
             raise TrainingError(f"{self.out}: joint training stopped at epoch {end} ({reason}) and the guide alone trained after it; "
                                 f"{more} cannot extend it from there. Train a new run with it, and give runs you mean to extend "
                                 "--final-guide-epochs 0 (the final epochs can be added later with --resume)")
+
+    def _joint_extension(self, max_epochs: int, end: int, reason: str) -> str | None:
+        """The option that would extend joint training stopped at epoch ``end`` for ``reason``, or None."""
+        c = self.config
+        row = next((h for h in self.history if h["epoch"] == end), {})
+        steps, elapsed = row.get("step"), row.get("elapsed_s")
+        if reason.startswith("max_epochs"):
+            return f"--max-epochs {max_epochs}" if max_epochs > end else None
+        if reason.startswith("max_steps"):
+            return f"--max-steps {c.step_limit()}" if steps is not None and (not c.step_limit() or c.step_limit() > steps) else None
+        if reason.startswith("time budget") and elapsed is not None:
+            other_limit = max_epochs <= end or (c.step_limit() and steps is not None and steps >= c.step_limit())
+            if not other_limit and (not c.time_budget_s or c.time_budget_s > elapsed):
+                return f"--time-budget-s {c.time_budget_s:g}"
+        return None
 
     def _exact_heldout(self) -> float | None:
         """The model's exact log-likelihood per step on the episodes scored each epoch (1-D latents; else None)."""
