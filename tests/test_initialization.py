@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from pyro import poutine
 
 from delip_pyro.checkpoint import load_checkpoint
 from delip_pyro.cli import main as cli_main
@@ -12,6 +13,8 @@ from delip_pyro.inference.guide import GuideConfig
 from delip_pyro.inference.init.grid_em import GridEMConfig, GridFit, LandmarkWarning
 from delip_pyro.inference.init.start import InitConfig, InitializationError, exact_targets, fit_box, regress_maps, set_transition
 from delip_pyro.inference.model import DelipModel, ModelConfig
+from delip_pyro.errors import TrainingError
+from delip_pyro.inference.init.exact_guide import exact_log_likelihoods
 from delip_pyro.inference.training import AUTO_FINAL_GUIDE_EPOCHS, TrainConfig, Trainer
 
 
@@ -189,12 +192,23 @@ def test_a_start_with_the_fits_variances_fits_the_guide_to_that_model(data, tmp_
 
 
 def test_pretraining_without_rewards_starts_from_the_grid_fit(data, tmp_path):
-    tr = _trainer(data.without_rewards(), tmp_path / "p.pt", train={"mode": "pretrain"})
+    tr = _trainer(data.without_rewards(), tmp_path / "p.pt", train={"mode": "pretrain", "final_score_baseline": "exact"})
     assert tr.init_report["reward_rmse"] is None
     tr.run()
     # after a grid-em start the default ends with its final epochs of the guide alone
     assert [h["model_trained"] for h in tr.history] == [True] + [False] * AUTO_FINAL_GUIDE_EPOCHS
     assert tr.stop_reason == f"max_epochs (1) reached; then {AUTO_FINAL_GUIDE_EPOCHS} epochs of the guide alone"
+    # in those epochs q(s_1)'s score term is taken against each episode's exact likelihood under the held model
+    assert "score term against each episode's exact log-likelihood" in tr.schedule.describe()
+    assert torch.allclose(tr._episode_log_likelihoods, exact_log_likelihoods(tr.model, tr.obs, tr.act, None).float())
+    index = torch.arange(5)
+    with poutine.trace() as tape:  # the guide's first step carries the batch's baselines
+        tr._guide_fn(tr.obs[index], tr.act[index], index, torch.tensor(1.0), torch.tensor(1.0), n_total=len(tr.act))
+    assert torch.equal(tape.trace.nodes["s_1"]["fn"].baseline, tr._episode_log_likelihoods[index])
+    with pytest.raises(TrainingError, match="--final-score-baseline exact needs final epochs"):
+        _trainer(data.without_rewards(), tmp_path / "x.pt", train={"mode": "pretrain", "final_score_baseline": "exact", "final_guide_epochs": 0})
+    with pytest.raises(ValueError, match="final_score_baseline must be"):
+        TrainConfig(final_score_baseline="mean")
 
 
 def test_named_landmarks_too_rarely_seen_leave_the_start_unanchored_and_say_so(tmp_path):

@@ -521,8 +521,13 @@ class DelipGuide(nn.Module):
         n_total: int | None = None,
         annealing: torch.Tensor | float = 1.0,
         register: bool = True,
+        start_baseline: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Pyro guide matching :meth:`DelipModel.model`'s signature; returns states ``[B, T, D]``."""
+        """Pyro guide matching :meth:`DelipModel.model`'s signature; returns states ``[B, T, D]``.
+        ``start_baseline [B]``: what the score term of ``q(s_1)``'s regions is taken against (a
+        ``start_gradient`` "regions" guide; :meth:`TiltedNormal.with_baseline`)."""
+        if start_baseline is not None and not (self.config.combiner == "smoother" and self.config.start_gradient == "regions"):
+            raise ValueError("start_baseline needs the smoother guide with start_gradient 'regions' (a score term to take it against)")
         if register:
             pyro.module("delip_guide", self)
         B, T = actions.shape
@@ -548,8 +553,11 @@ class DelipGuide(nn.Module):
                     parts = (*move_t, first if t == 0 and first is not None else tuple(x[:, t] for x in message))
                     a_prev = actions[:, t - 1] if t > 0 else None
                     ev = self.evidence(maps, observations, actions, rewards, t)
+                    step = self._smoother_step(hid[:, t], s, t == 0, parts, prev_action=a_prev, evidence=ev)
+                    if t == 0 and start_baseline is not None:
+                        step = step.with_baseline(start_baseline)
                     with poutine.scale(scale=annealing):
-                        s = pyro.sample(f"s_{t + 1}", self._smoother_step(hid[:, t], s, t == 0, parts, prev_action=a_prev, evidence=ev))
+                        s = pyro.sample(f"s_{t + 1}", step)
                     states.append(s)
             else:
                 for t in pyro.markov(range(T)):

@@ -14,7 +14,9 @@ region it lands in learns by the score function (Pyro's ``score_parts``), the pl
 region by the implicit gradient of the region's own CDF. The implicit gradient through the whole
 CDF moves mass between two modes only by the draws in the valley between them, which a sharp tilt
 never makes, so a mode the rest of the episode rules out keeps its mass
-(docs/findings.md#the-first-steps-lottery).
+(docs/findings.md#the-first-steps-lottery). A ``baseline`` per batch element, which must not depend
+on the draw, is subtracted from the log weight that the score term is multiplied by: the gradient's
+mean is unchanged and its variance falls (docs/findings.md#a-baseline-for-the-first-steps-score-term).
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ class TiltedNormal(TorchDistribution):
     has_rsample = True
 
     def __init__(self, loc: torch.Tensor, scale: torch.Tensor, knots: torch.Tensor, log_tilt: torch.Tensor, regions: bool = False,
-                 validate_args=None):
+                 baseline: torch.Tensor | None = None, validate_args=None):
         if loc.shape[-1:] != (1,) or scale.shape != loc.shape or knots.shape[-1] < 2 or log_tilt.shape[-1] != knots.shape[-1]:
             raise ValueError(
                 "TiltedNormal needs loc and scale [..., 1] and knots and log_tilt [..., W >= 2]; got "
@@ -84,6 +86,9 @@ class TiltedNormal(TorchDistribution):
         W = knots.shape[-1]
         self.knots = knots.expand(batch + (W,))
         self.log_tilt = log_tilt.expand(batch + (W,))
+        if baseline is not None and not regions:
+            raise ValueError("TiltedNormal's baseline is for the regions' score term: it needs regions=True")
+        self.baseline = None if baseline is None else baseline.detach().expand(batch)
         super().__init__(batch, torch.Size([1]), validate_args=validate_args)
         self._segments()
 
@@ -190,7 +195,15 @@ class TiltedNormal(TorchDistribution):
             return super().score_parts(value)
         log_prob = self.log_prob(value)
         v = value.double()[..., 0]
-        return ScoreParts(log_prob=log_prob, score_function=self._region_of(self._segment_of(v))[1].to(log_prob.dtype), entropy_term=log_prob)
+        score = self._region_of(self._segment_of(v))[1].to(log_prob.dtype)
+        # Trace_ELBO's surrogate is log_r * score - entropy_term: with b * score in the entropy term
+        # it reads (log_r - b) * score - log q (both scaled alike by the site's scale)
+        entropy = log_prob if self.baseline is None else log_prob + self.baseline.to(log_prob.dtype) * score
+        return ScoreParts(log_prob=log_prob, score_function=score, entropy_term=entropy)
+
+    def with_baseline(self, baseline: torch.Tensor) -> "TiltedNormal":
+        """This distribution with the regions' score term taken against ``baseline [batch]`` (no gradient)."""
+        return TiltedNormal(self.loc, self.scale, self.knots, self.log_tilt, self.regions, baseline)
 
     def _moments(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``E[s]`` and ``E[s^2]`` ``[..., 1]`` (float64), from each segment's truncated Gaussian."""
@@ -220,4 +233,5 @@ class TiltedNormal(TorchDistribution):
             return self
         W = self.knots.shape[-1]
         return TiltedNormal(self.loc.expand(batch_shape + (1,)), self.scale.expand(batch_shape + (1,)),
-                            self.knots.expand(batch_shape + (W,)), self.log_tilt.expand(batch_shape + (W,)), self.regions)
+                            self.knots.expand(batch_shape + (W,)), self.log_tilt.expand(batch_shape + (W,)), self.regions,
+                            None if self.baseline is None else self.baseline.expand(batch_shape))

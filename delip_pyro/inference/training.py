@@ -29,7 +29,7 @@ from ..errors import TrainingError
 from ..io import run_metadata
 from .guide import GuideConfig
 from .init.grid_em import GridEMConfig
-from .init.exact_guide import GridPosterior, exact_log_likelihood, latent_grid
+from .init.exact_guide import GridPosterior, exact_log_likelihood, exact_log_likelihoods, latent_grid
 from .init.start import InitConfig, InitializationError, initialize_from_grid_em
 from .loading import CHECKPOINT_KIND, build
 from .model import ModelConfig
@@ -113,6 +113,13 @@ class TrainConfig:
     # the exact messages' weight beside the ELBO in those epochs; 0, the guide by its ELBO alone, left
     # the narrowest gap (docs/findings.md#a-final-phase-of-the-guide-alone)
     final_teacher_weight: float = 0.0
+    # in those epochs, the score term of q(s_1)'s regions taken against each training episode's exact
+    # log-likelihood under the held model (a 1-D grid, once when the phase starts), which the draw does
+    # not change, so the gradient keeps its mean and loses variance
+    # (docs/findings.md#a-baseline-for-the-first-steps-score-term): "exact" needs that score term
+    # (GuideConfig.start_gradient "regions"). "none", against 0, kept the guide's R^2 on the task's
+    # layout, where "exact" narrows the second layout's gap
+    final_score_baseline: Literal["exact", "none"] = "none"
     # epochs at the start with the observation and reward means held (their nets' hidden layers and
     # the mean rows of their last layers), while their variances, the transition and the guide learn.
     # 0: off. Measured (docs/findings.md#holding-the-maps): held throughout, joint SVI kept every
@@ -246,6 +253,8 @@ class TrainConfig:
             raise ValueError("model_lr_decay needs clip_norm > 0 (the decay is ClippedAdam's; plain Adam has none)")
         if self.final_guide_epochs and self.mode == "rewards-only":
             raise ValueError("final_guide_epochs needs a mode that trains the guide (Rewards-Only holds it)")
+        if self.final_score_baseline not in ("exact", "none"):
+            raise ValueError(f"final_score_baseline must be 'exact' or 'none', got {self.final_score_baseline!r}")
         if self.final_teacher_weight < 0:
             raise ValueError(f"final_teacher_weight must be >= 0, got {self.final_teacher_weight}")
         if self.final_teacher_weight and self.final_guide_epochs == 0:
@@ -322,6 +331,7 @@ class Schedule:
     model_lr_decay: float = 1.0  # the model's step times this after every step (TrainConfig.model_lr_decay)
     final_guide_epochs: int = 0  # epochs of the guide alone after joint training stops (TrainConfig.final_guide_epochs)
     final_teacher_weight: float = 0.0  # the exact messages' weight in those epochs (TrainConfig.final_teacher_weight)
+    final_score_baseline: str = "none"  # what q(s_1)'s score term is taken against in them (TrainConfig.final_score_baseline)
     maps_held_until: int = 0  # the observation and reward means (TrainConfig.hold_maps_epochs)
     exact_states_until: int = 0  # the model's gradient at exact posterior paths (TrainConfig.exact_states_epochs)
     exact_throughout: bool = False  # ... in every epoch (TrainConfig.model_states "exact")
@@ -349,7 +359,8 @@ class Schedule:
                 + ("" if self.guide_lr is None else f", the guide's {self.guide_lr:g}")
                 + ("" if self.model_lr_decay == 1 else f"; the model's lr times {self.model_lr_decay:g} a step ({self.model_lr_decay ** 400:.2g} by step 400)")
                 + ("" if not self.final_guide_epochs else f"; then {self.final_guide_epochs} epoch{'' if self.final_guide_epochs == 1 else 's'} of the guide alone, the model held, "
-                   + ("by its ELBO" if not self.final_teacher_weight else f"by its ELBO and the exact messages (weight {self.final_teacher_weight:g})")))
+                   + ("by its ELBO" if not self.final_teacher_weight else f"by its ELBO and the exact messages (weight {self.final_teacher_weight:g})")
+                   + ("" if self.final_score_baseline != "exact" else ", q(s_1)'s score term against each episode's exact log-likelihood")))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -375,6 +386,7 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
         model_lr_decay=config.model_lr_decay,
         final_guide_epochs=config.final_guide_epochs or 0,  # None (auto) is resolved by TrainConfig.resolved
         final_teacher_weight=config.final_teacher_weight,
+        final_score_baseline=config.final_score_baseline,
         maps_held_until=config.hold_maps_epochs,
         exact_states_until=config.exact_states_epochs,
         exact_throughout=config.model_states == "exact",
@@ -387,6 +399,15 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
 # the exact messages' weight when teacher_weight is None and the teacher applies
 # (docs/findings.md#the-bilstms-size-and-the-sleep-term)
 AUTO_TEACHER_WEIGHT = 0.3
+def _check_score_baseline(config: TrainConfig, guide_config: GuideConfig) -> None:
+    """Refuse ``final_score_baseline`` "exact" where there are no final epochs or, with the resolved
+    ``guide_config``, no score term of ``q(s_1)``'s regions to take it against."""
+    applies = bool(config.final_guide_epochs) and guide_config.combiner == "smoother" and guide_config.start_gradient == "regions"
+    if config.final_score_baseline == "exact" and not applies:
+        raise TrainingError("--final-score-baseline exact needs final epochs of the guide alone (--final-guide-epochs) and the "
+                            "smoother guide's q(s_1) with the regions' score term (--guide-start-gradient regions, a 1-D latent)")
+
+
 # the final epochs of the guide alone when final_guide_epochs is None, after a grid-em start where the
 # teacher applies (docs/findings.md#a-final-phase-of-the-guide-alone)
 AUTO_FINAL_GUIDE_EPOCHS = 2
@@ -540,6 +561,7 @@ class Trainer:
             guide_config = guide_config.resolved(model_config.latent_dim)
         except ValueError as e:
             raise TrainingError(f"--guide-{e}") from None
+        _check_score_baseline(self.config, guide_config)
         self.model_config, self.guide_config = model_config, guide_config
         if self.init_config.exact_targets == "messages" and guide_config.combiner != "smoother":
             raise TrainingError(f"--init-exact-targets messages needs the smoother combiner (the {guide_config.combiner!r} guide has no message)")
@@ -711,7 +733,18 @@ class Trainer:
         if self.path_guide is not None:
             return None
         with self._weighted():
-            return self.guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing, register=self.config.mode != "rewards-only")
+            return self.guide.guide(obs, act, rew, index=index, n_total=n_total, annealing=annealing, register=self.config.mode != "rewards-only",
+                                    start_baseline=self._start_baseline(index))
+
+    def _start_baseline(self, index: torch.Tensor) -> torch.Tensor | None:
+        """In the final epochs with ``final_score_baseline`` "exact", the batch's exact log-likelihoods
+        ``[B]`` under the held model (computed for every training episode once, when first asked); else None."""
+        if self.joint_end is None or self.config.final_score_baseline != "exact":
+            return None
+        if getattr(self, "_episode_log_likelihoods", None) is None:
+            with torch.no_grad():
+                self._episode_log_likelihoods = exact_log_likelihoods(self.model, self.obs, self.act, self.rew).to(self.obs.dtype)
+        return self._episode_log_likelihoods[index]
 
     def _weighted(self):
         """The batch's per-episode weights (``batch_weights`` "stratified") on every site; else nothing."""
