@@ -8,6 +8,8 @@ posterior does not: how much, and what a stray draw costs there.
 
     python research/probe_start_draws.py runs/h64_s3/seed3.pt:3 --draws 64
 
+``--training N`` scores the first N of the checkpoint's own training episodes instead.
+
 Measured: docs/findings.md#the-first-steps-lottery.
 """
 
@@ -25,7 +27,8 @@ from delip_pyro.inference.init.exact_guide import exact_log_likelihoods
 from delip_pyro.posterior import draws_by_site
 
 from _checkpoints import add_checkpoint_arguments, scored_checkpoints
-from probe_guide_misplaced import start_posteriors
+from delip_pyro.envs.doors import layout
+from probe_guide_misplaced import start_posteriors, training_episodes
 
 
 def _near_mass(grid: np.ndarray, exact: np.ndarray, at: np.ndarray, near: float) -> np.ndarray:
@@ -100,14 +103,18 @@ def main(argv=None) -> int:
     p.add_argument("--near", type=float, default=1.0, help="a draw's neighbourhood, in latent units")
     p.add_argument("--floor", type=float, default=1e-3, help="a stray draw's neighbourhood holds less exact mass than this")
     p.add_argument("--top", type=int, default=8)
+    p.add_argument("--training", type=int, default=0, metavar="N",
+                   help="score the first N of the checkpoint's own training episodes instead (a fit, or a generalisation?)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
-    if args.draws < 1 or args.episodes < 1:
-        p.error("--draws and --episodes must be >= 1")
+    if args.draws < 1 or args.episodes < 1 or args.training < 0:
+        p.error("--draws and --episodes must be >= 1, --training >= 0")
     rows = []
     for path, seed, model, guide, held in scored_checkpoints(args):
         if model.latent_dim != 1:
             raise SystemExit(f"{path}: the exact posterior needs a 1-D latent; this model's has {model.latent_dim}")
+        if args.training:
+            held = training_episodes(seed, args.training, layout(args.layout))
         obs, act, rew = data_tensors(held, "cpu", with_rewards=True)
         r = draws_by_start(model, guide, obs, act, rew, args.draws, seed, args.points, args.near, args.floor)
         rows.append(summarise(path, r, held.n_steps, args.top))
