@@ -109,12 +109,9 @@ def test_regions_split_at_the_valleys_and_keep_the_density():
     assert torch.equal(d.log_prob(s), plain.log_prob(s))
 
 
-@pytest.mark.parametrize("regions", [False, True])
-def test_the_elbo_gradient_that_moves_mass_between_modes(regions):
-    """E_q[f] with f = -50 on the right mode (smooth, flat in each mode): the true gradient in
-    ``theta`` is -50 p (1 - p) = -12.5 at p = 1/2 (the loss's: +12.5). The implicit gradient through
-    the whole CDF sees it only by draws in the valley (none here), so it misses it; the regions'
-    score function sees it."""
+def _mode_gradient(regions: bool = True, baseline=None, n: int = 20000, seed: int = 0) -> float:
+    """-d ELBO / d theta on the two modes (f = -50 on the right one), by ``n`` draws; with ``regions``,
+    the regions' score term taken against ``baseline`` (None: 0)."""
     import pyro
     from pyro.infer import Trace_ELBO
 
@@ -125,33 +122,7 @@ def test_the_elbo_gradient_that_moves_mass_between_modes(regions):
         pyro.factor("f", -50.0 * torch.sigmoid(s[..., 0] / 0.1))
 
     def guide():
-        pyro.sample("s", _two_modes(theta, regions).to_event(0))
-
-    pyro.set_rng_seed(0)
-    n = 20000
-    elbo = Trace_ELBO(num_particles=n, vectorize_particles=True, max_plate_nesting=1)
-    loss = elbo.differentiable_loss(model, guide)
-    (grad,) = torch.autograd.grad(loss, theta)
-    # -d ELBO / d theta: the entropy and the prior's parts are symmetric and vanish at theta = 0
-    if regions:
-        assert float(grad) == pytest.approx(12.5, abs=1.5)
-    else:
-        assert abs(float(grad) - 12.5) > 5
-
-
-def _mode_gradient(baseline, n: int = 20000, seed: int = 0) -> float:
-    """-d ELBO / d theta on the two modes (f = -50 on the right one), the regions' score term taken against ``baseline``."""
-    import pyro
-    from pyro.infer import Trace_ELBO
-
-    theta = torch.tensor(0.0, dtype=torch.float64, requires_grad=True)
-
-    def model():
-        s = pyro.sample("s", pyro.distributions.Normal(torch.zeros(1, dtype=torch.float64), 100.0).to_event(1))
-        pyro.factor("f", -50.0 * torch.sigmoid(s[..., 0] / 0.1))
-
-    def guide():
-        d = _two_modes(theta, True)
+        d = _two_modes(theta, regions)
         pyro.sample("s", (d if baseline is None else d.with_baseline(torch.tensor([baseline], dtype=torch.float64))).to_event(0))
 
     pyro.set_rng_seed(seed)
@@ -159,14 +130,27 @@ def _mode_gradient(baseline, n: int = 20000, seed: int = 0) -> float:
     return float(torch.autograd.grad(loss, theta)[0])
 
 
+@pytest.mark.parametrize("regions", [False, True])
+def test_the_elbo_gradient_that_moves_mass_between_modes(regions):
+    """E_q[f] with f = -50 on the right mode (smooth, flat in each mode): the true gradient in
+    ``theta`` is -50 p (1 - p) = -12.5 at p = 1/2 (the loss's: +12.5). The implicit gradient through
+    the whole CDF sees it only by draws in the valley (none here), so it misses it; the regions'
+    score function sees it."""
+    grad = _mode_gradient(regions)  # the entropy and the prior's parts are symmetric and vanish at theta = 0
+    if regions:
+        assert grad == pytest.approx(12.5, abs=1.5)
+    else:
+        assert abs(grad - 12.5) > 5
+
+
 def test_a_baseline_keeps_the_score_terms_mean_and_cuts_its_spread():
     """The log weight is about -6 on the left mode and -56 on the right: against a baseline of -31 each
     draw's score term is -12.5 (the exact gradient's), where without one it is +3 or -28. Any baseline
     leaves the mean; the log density, and so the ELBO's value, is unchanged."""
-    plain = [_mode_gradient(None, n=400, seed=k) for k in range(8)]
-    based = [_mode_gradient(-31.0, n=400, seed=k) for k in range(8)]
+    plain = [_mode_gradient(n=400, seed=k) for k in range(8)]
+    based = [_mode_gradient(baseline=-31.0, n=400, seed=k) for k in range(8)]
     assert float(torch.tensor(based).std()) < 0.2 * float(torch.tensor(plain).std())
-    assert _mode_gradient(-31.0) == pytest.approx(12.5, abs=0.3) and _mode_gradient(500.0) == pytest.approx(12.5, abs=6)
+    assert _mode_gradient(baseline=-31.0) == pytest.approx(12.5, abs=0.3) and _mode_gradient(baseline=500.0) == pytest.approx(12.5, abs=6)
     d = _two_modes(torch.tensor(0.0, dtype=torch.float64), True)
     s = d.sample((5,))
     assert torch.equal(d.with_baseline(torch.tensor([3.0], dtype=torch.float64)).log_prob(s), d.log_prob(s))
