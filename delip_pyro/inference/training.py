@@ -116,9 +116,9 @@ class TrainConfig:
     # in those epochs, the score term of q(s_1)'s regions taken against each training episode's exact
     # log-likelihood under the held model (a 1-D grid, once when the phase starts), which the draw does
     # not change, so the gradient keeps its mean and loses variance
-    # (docs/findings.md#a-baseline-for-the-first-steps-score-term): "exact" needs that score term
-    # (GuideConfig.start_gradient "regions"). "none", against 0, kept the guide's R^2 on the task's
-    # layout, where "exact" narrows the second layout's gap
+    # (docs/findings.md#a-baseline-for-the-first-steps-score-term); "exact" needs that score term
+    # (GuideConfig.start_gradient "regions"). "none" (against 0) is the default: "exact" raised the
+    # second layout's guide R^2 but widened the task layout's gap
     final_score_baseline: Literal["exact", "none"] = "none"
     # epochs at the start with the observation and reward means held (their nets' hidden layers and
     # the mean rows of their last layers), while their variances, the transition and the guide learn.
@@ -399,6 +399,11 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
 # the exact messages' weight when teacher_weight is None and the teacher applies
 # (docs/findings.md#the-bilstms-size-and-the-sleep-term)
 AUTO_TEACHER_WEIGHT = 0.3
+# the final epochs of the guide alone when final_guide_epochs is None, after a grid-em start where the
+# teacher applies (docs/findings.md#a-final-phase-of-the-guide-alone)
+AUTO_FINAL_GUIDE_EPOCHS = 2
+
+
 def _check_score_baseline(config: TrainConfig, guide_config: GuideConfig) -> None:
     """Refuse ``final_score_baseline`` "exact" where there are no final epochs or, with the resolved
     ``guide_config``, no score term of ``q(s_1)``'s regions to take it against."""
@@ -408,9 +413,6 @@ def _check_score_baseline(config: TrainConfig, guide_config: GuideConfig) -> Non
                             "smoother guide's q(s_1) with the regions' score term (--guide-start-gradient regions, a 1-D latent)")
 
 
-# the final epochs of the guide alone when final_guide_epochs is None, after a grid-em start where the
-# teacher applies (docs/findings.md#a-final-phase-of-the-guide-alone)
-AUTO_FINAL_GUIDE_EPOCHS = 2
 # what Rewards-Only may change: the rewards (where the goal is and what it and the walls pay)
 REWARD_FIELDS = ("goal_door", "goal_reward", "wall_penalty", "horizon", "gamma")
 
@@ -647,6 +649,7 @@ class Trainer:
         self.falling_epochs = 0
         self.saved_exact = None  # the exact held-out log-likelihood at the last checkpoint (1-D latents)
         self.joint_end = None  # {"epoch", "reason"}: where and why joint training stopped, if a phase of the guide alone follows
+        self._episode_log_likelihoods = None  # [N]: the training episodes' exact log-likelihoods, the final epochs' baseline
 
     # ---- pieces -----------------------------------------------------------------------------
     def _svi_seconds(self) -> float:
@@ -741,7 +744,7 @@ class Trainer:
         ``[B]`` under the held model (computed for every training episode once, when first asked); else None."""
         if self.joint_end is None or self.config.final_score_baseline != "exact":
             return None
-        if getattr(self, "_episode_log_likelihoods", None) is None:
+        if self._episode_log_likelihoods is None:
             with torch.no_grad():
                 self._episode_log_likelihoods = exact_log_likelihoods(self.model, self.obs, self.act, self.rew).to(self.obs.dtype)
         return self._episode_log_likelihoods[index]
