@@ -157,3 +157,16 @@ def test_a_baseline_keeps_the_score_terms_mean_and_cuts_its_spread():
     assert d.with_baseline(torch.tensor([3.0], dtype=torch.float64)).expand((4, 1)).baseline.shape == (4, 1)
     with pytest.raises(ValueError, match="needs regions=True"):
         _two_modes(torch.tensor(0.0, dtype=torch.float64), False).with_baseline(torch.tensor([0.0], dtype=torch.float64))
+
+
+def test_the_density_on_sorted_points_is_log_prob_at_them():
+    """log_prob_on (a sorted search of the knots) gives log_prob's values, batch by batch, and its gradient."""
+    loc = torch.tensor([[0.3], [-1.0]], dtype=torch.float64, requires_grad=True)
+    d = TiltedNormal(loc, torch.tensor([[0.7], [1.5]], dtype=torch.float64), KNOTS, torch.stack([STEP, 0.5 * STEP]))
+    points = torch.linspace(-4.0, 4.0, 33, dtype=torch.float64)  # beyond the knots on both sides too
+    on = d.log_prob_on(points)
+    assert on.shape == (2, 33)
+    assert torch.allclose(on, d.log_prob(points[:, None, None]).T, atol=1e-10)
+    (g_on,) = torch.autograd.grad(on.sum(), loc, retain_graph=True)  # the segments are shared
+    (g,) = torch.autograd.grad(d.log_prob(points[:, None, None]).sum(), loc)
+    assert torch.allclose(g_on, g, atol=1e-8)

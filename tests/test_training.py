@@ -739,3 +739,33 @@ def test_the_default_teacher_is_on_where_it_applies_and_recorded_as_a_number(dat
     two_d = Trainer(data, tmp_path / "auto2.pt", seed=0, model_config=ModelConfig(latent_dim=2, hidden_dim=32), config=TrainConfig(**SMALL, max_epochs=1),
                     progress=False, init_config=RANDOM)
     assert two_d.config.teacher_weight == 0.0
+
+
+def test_the_final_epochs_can_add_q_s1s_exact_reverse_kl(data, tmp_path):
+    """--final-start-kl: in the final epochs, KL(q(s_1) || p(s_1 | episode)) on the grid beside the ELBO,
+    the exact posteriors computed once under the held model; it lowers that KL where the ELBO alone does not."""
+    from delip_pyro.inference.init.exact_guide import exact_start_log_posteriors
+    from delip_pyro.inference.objectives import grid_reverse_kl
+
+    runs = {}
+    for weight in (0.0, 30.0):
+        tr = _trainer(data, tmp_path / f"k{weight:g}.pt", max_epochs=1, final_guide_epochs=6, final_start_kl=weight, freeze_transition_epochs=0,
+                      teacher_weight=0.0)
+        tr.run()
+        runs[weight] = tr
+    plain, kl = runs[0.0], runs[30.0]
+    assert plain.history[0] == {**kl.history[0], "elapsed_s": plain.history[0]["elapsed_s"], "seconds_per_step": plain.history[0]["seconds_per_step"]}
+    assert [h["guide_learns"] for h in kl.history] == ["elbo"] + ["elbo and q(s_1)'s exact reverse KL"] * 6
+    assert "beside q(s_1)'s exact reverse KL (weight 30)" in kl.schedule.describe() and plain._exact_starts is None
+    grid, log_p = exact_start_log_posteriors(kl.model, kl.obs, kl.act, kl.rew)
+    assert torch.allclose(kl._exact_starts[1], log_p.float()) and torch.allclose(log_p.exp().sum(-1), torch.ones(len(kl.act), dtype=log_p.dtype))
+
+    def mean_kl(tr):
+        with torch.no_grad():
+            return float(grid_reverse_kl(tr.guide.start_distribution(tr.obs, tr.act, tr.rew), grid, log_p.float()).mean())
+
+    assert mean_kl(kl) < 0.95 * mean_kl(plain)  # measured: 0.44 against 0.51
+    with pytest.raises(TrainingError, match="--final-start-kl needs final epochs"):
+        _trainer(data, tmp_path / "x.pt", max_epochs=1, final_guide_epochs=0, final_start_kl=1.0)
+    with pytest.raises(ValueError, match="final_start_kl must be >= 0"):
+        TrainConfig(final_start_kl=-1.0)

@@ -554,8 +554,10 @@ class DelipGuide(nn.Module):
                     a_prev = actions[:, t - 1] if t > 0 else None
                     ev = self.evidence(maps, observations, actions, rewards, t)
                     step = self._smoother_step(hid[:, t], s, t == 0, parts, prev_action=a_prev, evidence=ev)
-                    if t == 0 and start_baseline is not None:
-                        step = step.with_baseline(start_baseline)
+                    if t == 0:
+                        if start_baseline is not None:
+                            step = step.with_baseline(start_baseline)
+                        self.last_start = step  # q(s_1) of this batch, for a term beside the ELBO (Trainer.start_kl_loss)
                     with poutine.scale(scale=annealing):
                         s = pyro.sample(f"s_{t + 1}", step)
                     states.append(s)

@@ -47,6 +47,15 @@ def auxiliary_svi(model_fn: Callable, guide_fn: Callable, optim, extra_loss: Cal
     return SVI(model_fn, guide_fn, optim, loss=elbo.differentiable_loss, loss_and_grads=loss_and_grads)
 
 
+def grid_reverse_kl(q, grid: torch.Tensor, log_p: torch.Tensor) -> torch.Tensor:
+    """``KL(q || p)`` per batch element ``[B]`` for a 1-D ``q`` of batch shape ``[B]`` and ``log p [B, G]``,
+    both normalised on ``grid [G]``; differentiable in ``q``'s parameters. It is large wherever ``q`` puts
+    mass that ``p`` rules out, which an ELBO's draws see only by chance."""
+    on = q.log_prob_on(grid) if hasattr(q, "log_prob_on") else q.log_prob(grid.to(log_p.dtype)[:, None, None]).T
+    log_q = torch.log_softmax(on.to(log_p.dtype), -1)  # [B, G]
+    return (log_q.exp() * (log_q - log_p)).sum(-1)
+
+
 def point_mass_guide(states: torch.Tensor, index: torch.Tensor, n_total: int | None = None, annealing=1.0) -> None:
     """A guide's Pyro program that puts the model's latent sites ``s_1 .. s_T`` at ``states [B, T, D]``
     (point masses, so ``log q`` is 0) for the batch ``index [B]`` among ``n_total`` trajectories."""

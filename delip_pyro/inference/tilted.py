@@ -125,6 +125,17 @@ class TiltedNormal(TorchDistribution):
         v = value.double()[..., 0]
         return self._log_prob_in(v, self._segment_of(v)).to(self.loc.dtype)
 
+    def log_prob_on(self, points: torch.Tensor) -> torch.Tensor:
+        """``log q`` at each of ``points [G]`` (sorted) for every batch element, ``[..., G]``: a sorted
+        search of the knots, where :meth:`log_prob` compares every value with every knot."""
+        x = self.knots.double().contiguous()
+        v = points.double().expand(x.shape[:-1] + points.shape).contiguous()
+        j = torch.searchsorted(x, v, right=True)  # the segment: how many knots are <= v
+        mu, sig = self.loc.double(), self.scale.double()  # [..., 1]
+        log_n = -0.5 * ((v - mu) / sig) ** 2 - torch.log(sig) - _LOG_SQRT_2PI
+        tilt = self._level.gather(-1, j) + self._slope.gather(-1, j) * (v - self._anchor.gather(-1, j))
+        return (log_n + tilt - self._log_z.unsqueeze(-1)).to(self.loc.dtype)
+
     def _log_prob_in(self, v: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
         """``log q(v)`` ``[...]`` (float64) of values ``v [...]`` in segments ``j [...]``."""
         mu, sig = self.loc.double()[..., 0], self.scale.double()[..., 0]

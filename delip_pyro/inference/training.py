@@ -29,12 +29,12 @@ from ..errors import TrainingError
 from ..io import run_metadata
 from .guide import GuideConfig
 from .init.grid_em import GridEMConfig
-from .init.exact_guide import GridPosterior, exact_log_likelihood, exact_log_likelihoods, latent_grid
+from .init.exact_guide import GridPosterior, exact_log_likelihood, exact_log_likelihoods, exact_start_log_posteriors, latent_grid
 from .init.start import InitConfig, InitializationError, initialize_from_grid_em
 from .loading import CHECKPOINT_KIND, build
 from .model import ModelConfig
 from .init.grid_hmm import posterior_cells
-from .objectives import auxiliary_svi, elbo_svi, evaluate_elbo, exact_posterior_svi, ramp, sleep_term
+from .objectives import auxiliary_svi, elbo_svi, evaluate_elbo, exact_posterior_svi, grid_reverse_kl, ramp, sleep_term
 from .reward_states import PathGuide, PathScore, posterior_paths
 
 
@@ -120,6 +120,13 @@ class TrainConfig:
     # (GuideConfig.start_gradient "regions"). "none" (against 0) is the default: "exact" raised the
     # second layout's guide R^2 but widened the task layout's gap
     final_score_baseline: Literal["exact", "none"] = "none"
+    # in those epochs, this weight times KL(q(s_1) || p(s_1 | episode)) beside the ELBO, both on the
+    # grid: the held model's exact posterior of the first state for every training episode once when the
+    # phase starts, the guide's q(s_1) of the ELBO's own batch. Exact where the ELBO's draws see a start
+    # the episode rules out only by chance. 0 (none) is the default: 10 narrowed the second layout's gap
+    # on every seed and left the task layout's as it was, but costs 0.3-0.8 minutes a run
+    # (docs/findings.md#the-first-steps-reverse-kl)
+    final_start_kl: float = 0.0
     # epochs at the start with the observation and reward means held (their nets' hidden layers and
     # the mean rows of their last layers), while their variances, the transition and the guide learn.
     # 0: off. Measured (docs/findings.md#holding-the-maps): held throughout, joint SVI kept every
@@ -257,6 +264,10 @@ class TrainConfig:
             raise ValueError(f"final_score_baseline must be 'exact' or 'none', got {self.final_score_baseline!r}")
         if self.final_teacher_weight < 0:
             raise ValueError(f"final_teacher_weight must be >= 0, got {self.final_teacher_weight}")
+        if not self.final_start_kl >= 0:
+            raise ValueError(f"final_start_kl must be >= 0, got {self.final_start_kl}")
+        if self.final_start_kl and not self._elbo_trains_the_guide():
+            raise ValueError("final_start_kl > 0 needs elbo 'trace', guide_objective 'elbo', model_states 'guide' and a mode that trains the guide")
         if self.final_teacher_weight and self.final_guide_epochs == 0:
             raise ValueError("final_teacher_weight > 0 needs final_guide_epochs > 0 (it is the weight in those epochs)")
         if self.final_teacher_weight and not self._elbo_trains_the_guide():
@@ -332,6 +343,7 @@ class Schedule:
     final_guide_epochs: int = 0  # epochs of the guide alone after joint training stops (TrainConfig.final_guide_epochs)
     final_teacher_weight: float = 0.0  # the exact messages' weight in those epochs (TrainConfig.final_teacher_weight)
     final_score_baseline: str = "none"  # what q(s_1)'s score term is taken against in them (TrainConfig.final_score_baseline)
+    final_start_kl: float = 0.0  # the weight of q(s_1)'s exact reverse KL in them (TrainConfig.final_start_kl)
     maps_held_until: int = 0  # the observation and reward means (TrainConfig.hold_maps_epochs)
     exact_states_until: int = 0  # the model's gradient at exact posterior paths (TrainConfig.exact_states_epochs)
     exact_throughout: bool = False  # ... in every epoch (TrainConfig.model_states "exact")
@@ -360,7 +372,8 @@ class Schedule:
                 + ("" if self.model_lr_decay == 1 else f"; the model's lr times {self.model_lr_decay:g} a step ({self.model_lr_decay ** 400:.2g} by step 400)")
                 + ("" if not self.final_guide_epochs else f"; then {self.final_guide_epochs} epoch{'' if self.final_guide_epochs == 1 else 's'} of the guide alone, the model held, "
                    + ("by its ELBO" if not self.final_teacher_weight else f"by its ELBO and the exact messages (weight {self.final_teacher_weight:g})")
-                   + ("" if self.final_score_baseline != "exact" else ", q(s_1)'s score term against each episode's exact log-likelihood")))
+                   + ("" if self.final_score_baseline != "exact" else ", q(s_1)'s score term against each episode's exact log-likelihood")
+                   + ("" if not self.final_start_kl else f", beside q(s_1)'s exact reverse KL (weight {self.final_start_kl:g})")))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -387,6 +400,7 @@ def resolve_schedule(config: TrainConfig, init_method: str) -> Schedule:
         final_guide_epochs=config.final_guide_epochs or 0,  # None (auto) is resolved by TrainConfig.resolved
         final_teacher_weight=config.final_teacher_weight,
         final_score_baseline=config.final_score_baseline,
+        final_start_kl=config.final_start_kl,
         maps_held_until=config.hold_maps_epochs,
         exact_states_until=config.exact_states_epochs,
         exact_throughout=config.model_states == "exact",
@@ -404,13 +418,17 @@ AUTO_TEACHER_WEIGHT = 0.3
 AUTO_FINAL_GUIDE_EPOCHS = 2
 
 
-def _check_score_baseline(config: TrainConfig, guide_config: GuideConfig) -> None:
+def _check_final_terms(config: TrainConfig, guide_config: GuideConfig, latent_dim: int) -> None:
     """Refuse ``final_score_baseline`` "exact" where there are no final epochs or, with the resolved
-    ``guide_config``, no score term of ``q(s_1)``'s regions to take it against."""
+    ``guide_config``, no score term of ``q(s_1)``'s regions to take it against; and ``final_start_kl``
+    without final epochs, the smoother guide or a 1-D latent."""
     applies = bool(config.final_guide_epochs) and guide_config.combiner == "smoother" and guide_config.start_gradient == "regions"
     if config.final_score_baseline == "exact" and not applies:
         raise TrainingError("--final-score-baseline exact needs final epochs of the guide alone (--final-guide-epochs) and the "
                             "smoother guide's q(s_1) with the regions' score term (--guide-start-gradient regions, a 1-D latent)")
+    if config.final_start_kl and not (config.final_guide_epochs and guide_config.combiner == "smoother" and latent_dim == 1):
+        raise TrainingError("--final-start-kl needs final epochs of the guide alone (--final-guide-epochs), the smoother guide and "
+                            f"a 1-D latent (an exact grid posterior of s_1); got latent dimension {latent_dim} and the {guide_config.combiner!r} combiner")
 
 
 # what Rewards-Only may change: the rewards (where the goal is and what it and the walls pay)
@@ -563,7 +581,7 @@ class Trainer:
             guide_config = guide_config.resolved(model_config.latent_dim)
         except ValueError as e:
             raise TrainingError(f"--guide-{e}") from None
-        _check_score_baseline(self.config, guide_config)
+        _check_final_terms(self.config, guide_config, model_config.latent_dim)
         self.model_config, self.guide_config = model_config, guide_config
         if self.init_config.exact_targets == "messages" and guide_config.combiner != "smoother":
             raise TrainingError(f"--init-exact-targets messages needs the smoother combiner (the {guide_config.combiner!r} guide has no message)")
@@ -650,6 +668,8 @@ class Trainer:
         self.saved_exact = None  # the exact held-out log-likelihood at the last checkpoint (1-D latents)
         self.joint_end = None  # {"epoch", "reason"}: where and why joint training stopped, if a phase of the guide alone follows
         self._episode_log_likelihoods = None  # [N]: the training episodes' exact log-likelihoods, the final epochs' baseline
+        self._exact_starts = None  # (grid [G], log p(s_1 | episode) [N, G]) of the training episodes, for final_start_kl
+        self._batch_index = None  # the episodes of the SVI step under way
 
     # ---- pieces -----------------------------------------------------------------------------
     def _svi_seconds(self) -> float:
@@ -701,8 +721,12 @@ class Trainer:
             params = None if c.exact_guide == "paths" else self._guide_params
             return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, guide_loss, params)
         teacher = self._teacher_weight_now()
-        if teacher:
-            return auxiliary_svi(self._model_fn, self._guide_fn, self.optim, lambda act, n: self.teacher_loss(n), teacher)
+        start_kl = self.config.final_start_kl if self.joint_end is not None else 0.0
+        if teacher or start_kl:
+            def terms(act, n):
+                return (teacher * self.teacher_loss(n) if teacher else 0.0) + (start_kl * self.start_kl_loss(n) if start_kl else 0.0)
+
+            return auxiliary_svi(self._model_fn, self._guide_fn, self.optim, terms)
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
             weight = c.sleep_weight if c.guide_objective == "both" else 1.0
@@ -812,6 +836,17 @@ class Trainer:
         weights = torch.full(points.shape, 1.0 / n_points, dtype=self.obs.dtype)
         ce = self.guide.message_cross_entropy(self.obs[e], self.act[e], r, points.to(self.obs.device), weights.to(self.obs.device))
         return (n_total / B) * ce.sum()
+
+    def start_kl_loss(self, n_total: int) -> torch.Tensor:
+        """``KL(q(s_1) || p(s_1 | episode))`` on the grid for the batch the ELBO just drew (the guide's
+        ``last_start``), summed and scaled like the ELBO's plate; the exact posteriors of every training
+        episode are computed once, under the held model."""
+        if self._exact_starts is None:
+            grid, log_p = exact_start_log_posteriors(self.model, self.obs, self.act, self.rew)
+            self._exact_starts = grid, log_p.to(self.obs.dtype)
+        grid, log_p = self._exact_starts
+        index = self._batch_index
+        return (n_total / len(index)) * self._weight_of(grid_reverse_kl(self.guide.last_start, grid, log_p[index])).sum()
 
     def _guide_fn_no_grad(self, *args, **kwargs):
         """The guide without gradients: the sleep objective trains it, the ELBO only needs its states."""
@@ -1095,12 +1130,19 @@ class Trainer:
             # where the model's gradient took its states, and by what the guide learned, this epoch
             "model_states": "exact" if self._svi_exact else ("posterior paths" if self.path_guide is not None else "guide"),
             "guide_learns": ({"paths": "exact paths", "elbo": "elbo", "both": "elbo and exact paths"}[c.exact_guide] if self._svi_exact
-                             else "held" if c.mode == "rewards-only" else "elbo and exact messages" if self._teacher_weight_now() else c.guide_objective),
+                             else "held" if c.mode == "rewards-only" else self._guide_learns_by()),
             "annealing": float(ann),
             "likelihood_scale": float(temper),
             "elapsed_s": round(self.elapsed_s, 2),
             "seconds_per_step": round(self._svi_seconds() / max(1, self.step), 4),
         }
+
+    def _guide_learns_by(self) -> str:
+        """What the guide learned by this epoch, where its own ELBO trains it: the ELBO, beside the exact
+        messages and (in the final epochs) q(s_1)'s exact reverse KL where they are on."""
+        terms = [self.config.guide_objective] + (["exact messages"] if self._teacher_weight_now() else [])
+        terms += ["q(s_1)'s exact reverse KL"] if self.joint_end is not None and self.config.final_start_kl else []
+        return " and ".join(terms)
 
     def _heldout_elbo(self) -> float:
         """The held-out ELBO per step of this epoch: the guide's, or (Rewards-Only at the posterior)
@@ -1114,6 +1156,7 @@ class Trainer:
         index = torch.as_tensor(idx, device=self.device)
         if self.config.batch_weights == "stratified":
             self._batch_weights = torch.as_tensor(self.sampler.stratified_weights(idx), dtype=self.obs.dtype, device=self.device)
+        self._batch_index = index
         args = (self.obs[index], self.act[index], index, ann, temper)
         if self.rew is not None:
             args += (self.rew[index],)
