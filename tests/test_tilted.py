@@ -170,3 +170,19 @@ def test_the_density_on_sorted_points_is_log_prob_at_them():
     (g_on,) = torch.autograd.grad(on.sum(), loc, retain_graph=True)  # the segments are shared
     (g,) = torch.autograd.grad(d.log_prob(points[:, None, None]).sum(), loc)
     assert torch.allclose(g_on, g, atol=1e-8)
+
+
+def test_the_grid_reverse_kl_is_the_gaussians_kl():
+    """grid_reverse_kl on a fine grid: KL(N(m, 1) || N(0, 1)) = m^2 / 2, by log_prob_on (a tilted q) or by
+    log_prob (any other 1-D q)."""
+    import pyro.distributions as dist
+
+    from delip_pyro.inference.objectives import grid_reverse_kl
+
+    grid = torch.linspace(-12.0, 12.0, 2401, dtype=torch.float64)
+    log_p = torch.log_softmax(-0.5 * grid**2, -1).expand(2, -1)
+    m = torch.tensor([[0.0], [1.0]], dtype=torch.float64)
+    normal = dist.Normal(m, torch.ones_like(m)).to_event(1)
+    flat = TiltedNormal(m, torch.ones_like(m), torch.linspace(-12.0, 12.0, 5, dtype=torch.float64), torch.zeros(5, dtype=torch.float64))
+    for q in (normal, flat):
+        assert torch.allclose(grid_reverse_kl(q, grid, log_p), torch.tensor([0.0, 0.5], dtype=torch.float64), atol=1e-4)
