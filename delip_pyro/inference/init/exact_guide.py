@@ -119,6 +119,9 @@ def exact_log_likelihoods(model, obs, act, rew, points: int = 241, chunk: int = 
     return torch.cat(out)
 
 
+START_LOG_FLOOR = -69.0  # log 1e-30: where the exact posterior of s_1 has no mass
+
+
 @torch.no_grad()
 def exact_start_log_posteriors(model, obs, act, rew, points: int = 241, chunk: int = 400) -> tuple[torch.Tensor, torch.Tensor]:
     """The grid ``[G]`` and the model's exact ``log p(s_1 | o, r, a)`` on it ``[N, G]`` (float64,
@@ -132,9 +135,6 @@ def exact_start_log_posteriors(model, obs, act, rew, points: int = 241, chunk: i
         beta = backward_messages(P, log_e, act[sl])[:, 0]  # [n, G]: what the whole episode says about s_1
         out.append(torch.log_softmax(log_p0 + torch.log(beta.clamp_min(1e-300)), -1).clamp_min(START_LOG_FLOOR))
     return grid, torch.cat(out)
-
-
-START_LOG_FLOOR = -69.0  # log 1e-30: where the exact posterior of s_1 has no mass
 
 
 def exact_log_likelihood(model, obs, act, rew, points: int = 241, chunk: int = 500) -> float:
