@@ -124,7 +124,7 @@ class TrainConfig:
     # grid: the held model's exact posterior of the first state for every training episode once when the
     # phase starts, the guide's q(s_1) of the ELBO's own batch. Exact where the ELBO's draws see a start
     # the episode rules out only by chance. 0 (none) is the default: 10 narrowed the second layout's gap
-    # on every seed and left the task layout's as it was, but costs 0.1-0.8 minutes a run
+    # on every seed and changed the task layout's little (its seed 1's R^2 fell to 0.947); 0.1-0.8 minutes a run
     # (docs/findings.md#the-first-steps-reverse-kl)
     final_start_kl: float = 0.0
     # epochs at the start with the observation and reward means held (their nets' hidden layers and
