@@ -34,14 +34,14 @@ def elbo_svi(model_fn: Callable, guide_fn: Callable, optim, jit: bool = False, i
 
 
 def auxiliary_svi(model_fn: Callable, guide_fn: Callable, optim, extra_loss: Callable, weight: float = 1.0) -> SVI:
-    """SVI whose step backpropagates the ELBO and ``weight`` times ``extra_loss(act, n_total)`` (the
+    """SVI whose step backpropagates the ELBO and ``weight`` times ``extra_loss(act, index, n_total)`` (the
     wake-sleep objective's sleep term, or the exact messages' cross-entropy), and reports the ELBO's
     loss. ``guide_fn`` decides whether the ELBO's gradient reaches the guide."""
     elbo = Trace_ELBO()
 
     def loss_and_grads(model, guide, obs, act, index, annealing, temper, rew=None, *, n_total):
         elbo_loss = elbo.differentiable_loss(model, guide, obs, act, index, annealing, temper, rew, n_total=n_total)
-        (elbo_loss + weight * extra_loss(act, n_total)).backward()
+        (elbo_loss + weight * extra_loss(act, index, n_total)).backward()
         return elbo_loss.detach()
 
     return SVI(model_fn, guide_fn, optim, loss=elbo.differentiable_loss, loss_and_grads=loss_and_grads)

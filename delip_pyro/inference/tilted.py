@@ -21,6 +21,7 @@ mean is unchanged and its variance falls (docs/findings.md#a-baseline-for-the-fi
 
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -213,8 +214,13 @@ class TiltedNormal(TorchDistribution):
         return ScoreParts(log_prob=log_prob, score_function=score, entropy_term=entropy)
 
     def with_baseline(self, baseline: torch.Tensor) -> "TiltedNormal":
-        """This distribution with the regions' score term taken against ``baseline [batch]`` (no gradient)."""
-        return TiltedNormal(self.loc, self.scale, self.knots, self.log_tilt, self.regions, baseline)
+        """This distribution with the regions' score term taken against ``baseline [batch]`` (no gradient);
+        its segments are shared, not recomputed."""
+        if not self.regions:
+            raise ValueError("TiltedNormal's baseline is for the regions' score term: it needs regions=True")
+        out = copy.copy(self)
+        out.baseline = baseline.detach().expand(self.batch_shape)
+        return out
 
     def _moments(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``E[s]`` and ``E[s^2]`` ``[..., 1]`` (float64), from each segment's truncated Gaussian."""

@@ -418,17 +418,16 @@ AUTO_TEACHER_WEIGHT = 0.3
 AUTO_FINAL_GUIDE_EPOCHS = 2
 
 
-def _check_final_terms(config: TrainConfig, guide_config: GuideConfig, latent_dim: int) -> None:
+def _check_final_terms(config: TrainConfig, guide_config: GuideConfig) -> None:
     """Refuse ``final_score_baseline`` "exact" where there are no final epochs or, with the resolved
     ``guide_config``, no score term of ``q(s_1)``'s regions to take it against; and ``final_start_kl``
-    without final epochs, the smoother guide or a 1-D latent."""
+    without final epochs."""
     applies = bool(config.final_guide_epochs) and guide_config.combiner == "smoother" and guide_config.start_gradient == "regions"
     if config.final_score_baseline == "exact" and not applies:
         raise TrainingError("--final-score-baseline exact needs final epochs of the guide alone (--final-guide-epochs) and the "
                             "smoother guide's q(s_1) with the regions' score term (--guide-start-gradient regions, a 1-D latent)")
-    if config.final_start_kl and not (config.final_guide_epochs and guide_config.combiner == "smoother" and latent_dim == 1):
-        raise TrainingError("--final-start-kl needs final epochs of the guide alone (--final-guide-epochs), the smoother guide and "
-                            f"a 1-D latent (an exact grid posterior of s_1); got latent dimension {latent_dim} and the {guide_config.combiner!r} combiner")
+    if config.final_start_kl and not config.final_guide_epochs:
+        raise TrainingError("--final-start-kl needs final epochs of the guide alone (--final-guide-epochs)")
 
 
 # what Rewards-Only may change: the rewards (where the goal is and what it and the walls pay)
@@ -573,7 +572,8 @@ class Trainer:
                                                saved=None if resumed is None else resumed.get("train_config", {}))
         except ValueError as e:
             raise TrainingError(str(e)) from None
-        for name, weight in (("teacher-weight", self.config.teacher_weight), ("final-teacher-weight", self.config.final_teacher_weight)):
+        for name, weight in (("teacher-weight", self.config.teacher_weight), ("final-teacher-weight", self.config.final_teacher_weight),
+                             ("final-start-kl", self.config.final_start_kl)):
             if weight and (model_config.latent_dim != 1 or guide_config.combiner != "smoother"):
                 raise TrainingError(f"--{name} needs a 1-D latent (an exact grid posterior) and the smoother guide (its messages); "
                                     f"got latent dimension {model_config.latent_dim} and the {guide_config.combiner!r} combiner")
@@ -581,7 +581,7 @@ class Trainer:
             guide_config = guide_config.resolved(model_config.latent_dim)
         except ValueError as e:
             raise TrainingError(f"--guide-{e}") from None
-        _check_final_terms(self.config, guide_config, model_config.latent_dim)
+        _check_final_terms(self.config, guide_config)
         self.model_config, self.guide_config = model_config, guide_config
         if self.init_config.exact_targets == "messages" and guide_config.combiner != "smoother":
             raise TrainingError(f"--init-exact-targets messages needs the smoother combiner (the {guide_config.combiner!r} guide has no message)")
@@ -669,7 +669,6 @@ class Trainer:
         self.joint_end = None  # {"epoch", "reason"}: where and why joint training stopped, if a phase of the guide alone follows
         self._episode_log_likelihoods = None  # [N]: the training episodes' exact log-likelihoods, the final epochs' baseline
         self._exact_starts = None  # (grid [G], log p(s_1 | episode) [N, G]) of the training episodes, for final_start_kl
-        self._batch_index = None  # the episodes of the SVI step under way
 
     # ---- pieces -----------------------------------------------------------------------------
     def _svi_seconds(self) -> float:
@@ -720,24 +719,27 @@ class Trainer:
             # a guide loss that runs the model (its ELBO) is backpropagated into the guide's parameters only
             params = None if c.exact_guide == "paths" else self._guide_params
             return exact_posterior_svi(self._model_fn, self.optim, self._exact_paths, guide_loss, params)
-        teacher = self._teacher_weight_now()
-        start_kl = self.config.final_start_kl if self.joint_end is not None else 0.0
+        teacher, start_kl = self._teacher_weight_now(), self._start_kl_now()
         if teacher or start_kl:
-            def terms(act, n):
-                return (teacher * self.teacher_loss(n) if teacher else 0.0) + (start_kl * self.start_kl_loss(n) if start_kl else 0.0)
+            def terms(act, index, n):
+                return (teacher * self.teacher_loss(n) if teacher else 0.0) + (start_kl * self.start_kl_loss(index, n) if start_kl else 0.0)
 
             return auxiliary_svi(self._model_fn, self._guide_fn, self.optim, terms)
         if c.guide_objective != "elbo" and c.mode != "rewards-only":
             guide_fn = self._guide_fn if c.guide_objective == "both" else self._guide_fn_no_grad
             weight = c.sleep_weight if c.guide_objective == "both" else 1.0
             # sleep_loss is looked up at each step, so a replaced one takes effect
-            return auxiliary_svi(self._model_fn, guide_fn, self.optim, lambda act, n: self.sleep_loss(act, n), weight)
+            return auxiliary_svi(self._model_fn, guide_fn, self.optim, lambda act, index, n: self.sleep_loss(act, n), weight)
         return elbo_svi(self._model_fn, self._guide_fn, self.optim, jit=c.elbo == "jit", iwae_particles=c.iwae_particles if c.elbo == "iwae" else 0)
 
     def _teacher_weight_now(self) -> float:
         """The exact messages' weight in this epoch: ``final_teacher_weight`` in the final epochs of the
         guide alone, else ``teacher_weight``."""
         return self.config.final_teacher_weight if self.joint_end is not None else self.config.teacher_weight
+
+    def _start_kl_now(self) -> float:
+        """The weight of q(s_1)'s exact reverse KL in this epoch: ``final_start_kl`` in the final epochs, else 0."""
+        return self.config.final_start_kl if self.joint_end is not None else 0.0
 
     def _exact_phase(self) -> bool:
         """Whether this epoch's model gradient is taken at exact posterior paths (``model_states`` "exact",
@@ -837,15 +839,14 @@ class Trainer:
         ce = self.guide.message_cross_entropy(self.obs[e], self.act[e], r, points.to(self.obs.device), weights.to(self.obs.device))
         return (n_total / B) * ce.sum()
 
-    def start_kl_loss(self, n_total: int) -> torch.Tensor:
-        """``KL(q(s_1) || p(s_1 | episode))`` on the grid for the batch the ELBO just drew (the guide's
-        ``last_start``), summed and scaled like the ELBO's plate; the exact posteriors of every training
-        episode are computed once, under the held model."""
+    def start_kl_loss(self, index: torch.Tensor, n_total: int) -> torch.Tensor:
+        """``KL(q(s_1) || p(s_1 | episode))`` on the grid for the batch ``index [B]`` the ELBO just drew
+        (the guide's ``last_start``), summed and scaled like the ELBO's plate; the exact posteriors of
+        every training episode are computed once, under the held model."""
         if self._exact_starts is None:
             grid, log_p = exact_start_log_posteriors(self.model, self.obs, self.act, self.rew)
             self._exact_starts = grid, log_p.to(self.obs.dtype)
         grid, log_p = self._exact_starts
-        index = self._batch_index
         return (n_total / len(index)) * self._weight_of(grid_reverse_kl(self.guide.last_start, grid, log_p[index])).sum()
 
     def _guide_fn_no_grad(self, *args, **kwargs):
@@ -1141,7 +1142,7 @@ class Trainer:
         """What the guide learned by this epoch, where its own ELBO trains it: the ELBO, beside the exact
         messages and (in the final epochs) q(s_1)'s exact reverse KL where they are on."""
         terms = [self.config.guide_objective] + (["exact messages"] if self._teacher_weight_now() else [])
-        terms += ["q(s_1)'s exact reverse KL"] if self.joint_end is not None and self.config.final_start_kl else []
+        terms += ["q(s_1)'s exact reverse KL"] if self._start_kl_now() else []
         return " and ".join(terms)
 
     def _heldout_elbo(self) -> float:
@@ -1156,7 +1157,6 @@ class Trainer:
         index = torch.as_tensor(idx, device=self.device)
         if self.config.batch_weights == "stratified":
             self._batch_weights = torch.as_tensor(self.sampler.stratified_weights(idx), dtype=self.obs.dtype, device=self.device)
-        self._batch_index = index
         args = (self.obs[index], self.act[index], index, ann, temper)
         if self.rew is not None:
             args += (self.rew[index],)
